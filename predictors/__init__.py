@@ -1,0 +1,1 @@
+"""Built-in predictor plugins, installed as ``trajbench.predictors``."""

@@ -1,0 +1,40 @@
+"""The contract every dataset adapter fulfils: list a split's scenario files, load one as a `Scene`.
+
+Adapters live in ``datasets/`` (installed as ``trajbench.datasets``) and register a factory in
+``trajbench.registry.DATASETS``. ``load`` raises `trajbench.scene.SceneError` naming the file for
+any bad input; callers such as ``trajbench preprocess`` count and skip those.
+"""
+
+from __future__ import annotations
+
+import abc
+from pathlib import Path
+
+from trajbench.scene import Scene
+
+
+class DatasetAdapter(abc.ABC):
+    """Reads one dataset format into validated `Scene`s (city frame)."""
+
+    #: registry name, e.g. ``"av2"``
+    name: str = ""
+    #: steps in the observation window and in the future (train/val)
+    observed_steps: int = 0
+    future_steps: int = 0
+
+    @abc.abstractmethod
+    def scenario_files(self, root: Path, split: str) -> list[Path]:
+        """Sorted paths that each identify one scenario of `split` under `root`."""
+
+    @abc.abstractmethod
+    def load(self, path: Path, split: str) -> Scene:
+        """Load one scenario; raise `SceneError` naming `path` when it is unusable."""
+
+    def fingerprint(self) -> str:
+        """A string that changes whenever this adapter's output for the same file would change."""
+        return f"{type(self).__module__}.{type(self).__qualname__}"
+
+    def load_split(self, root: Path, split: str):
+        """Yield `Scene`s of a split in file order (errors propagate; see ``preprocess``)."""
+        for path in self.scenario_files(Path(root), split):
+            yield self.load(path, split)

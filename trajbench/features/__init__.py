@@ -1,0 +1,1 @@
+"""Feature builders: Scene (city frame) to the tensors predictors consume."""
