@@ -5,4 +5,4 @@ The folder is ``datasets/`` in the source tree but installs under the ``trajbenc
 package ``datasets``. Importing this package registers the built-in adapters.
 """
 
-from trajbench.datasets import argoverse2  # noqa: F401  (registers "av2")
+from trajbench.datasets import argoverse1, argoverse2, synthetic_source  # noqa: F401  (register)

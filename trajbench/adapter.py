@@ -30,6 +30,10 @@ class DatasetAdapter(abc.ABC):
     def load(self, path: Path, split: str) -> Scene:
         """Load one scenario; raise `SceneError` naming `path` when it is unusable."""
 
+    def data_format(self, root: Path, split: str) -> str:
+        """The file format (and so the feature preset) of `root`/`split`: "av2" or "av1"."""
+        return self.name
+
     def fingerprint(self) -> str:
         """A string that changes whenever this adapter's output for the same file would change."""
         return f"{type(self).__module__}.{type(self).__qualname__}"

@@ -13,7 +13,7 @@ AV2 train/val, 50 for AV2 test, 50 / 20 for AV1), so that feature builders are v
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from enum import Enum, IntEnum
+from enum import IntEnum, StrEnum
 
 import numpy as np
 
@@ -36,7 +36,7 @@ class TrackCategory(IntEnum):
     FOCAL = 3
 
 
-class ObjectType(str, Enum):
+class ObjectType(StrEnum):
     """AV2's object types (same string values as ``av2``'s ``ObjectType``)."""
 
     VEHICLE = "vehicle"
@@ -51,7 +51,7 @@ class ObjectType(str, Enum):
     UNKNOWN = "unknown"
 
 
-class LaneType(str, Enum):
+class LaneType(StrEnum):
     """Lane types of AV2 maps; AV1 lanes are all ``VEHICLE``."""
 
     VEHICLE = "VEHICLE"
@@ -59,7 +59,7 @@ class LaneType(str, Enum):
     BUS = "BUS"
 
 
-class TurnDirection(str, Enum):
+class TurnDirection(StrEnum):
     """AV1's turn_direction tag."""
 
     NONE = "NONE"
@@ -67,7 +67,7 @@ class TurnDirection(str, Enum):
     RIGHT = "RIGHT"
 
 
-class LaneMarkType(str, Enum):
+class LaneMarkType(StrEnum):
     """AV2's lane-boundary mark types."""
 
     DASH_SOLID_YELLOW = "DASH_SOLID_YELLOW"
@@ -176,7 +176,7 @@ class DrivableRaster:
         """Bool ``[N]``: whether city-frame ``points [N, 2]`` fall on drivable cells."""
         city_to_image = np.linalg.inv(self.image_to_city)
         homog = np.concatenate([points, np.ones((len(points), 1))], axis=1)
-        img = (homog @ city_to_image.T)[:, :2].astype(np.int64)
+        img = np.floor((homog @ city_to_image.T)[:, :2]).astype(np.int64)
         h, w = self.mask.shape
         inside = (img[:, 0] >= 0) & (img[:, 0] < w) & (img[:, 1] >= 0) & (img[:, 1] < h)
         out = np.zeros(len(points), dtype=bool)

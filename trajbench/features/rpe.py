@@ -22,14 +22,6 @@ EPS = 1e-10
 RADIUS = 100.0
 
 
-def _cos_sin(v1: torch.Tensor, v2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """cos and sin of the angle from ``v1`` to ``v2`` (broadcast ``[..., 2]``)."""
-    norm = v1.norm(dim=-1) * v2.norm(dim=-1) + EPS
-    dot = v1[..., 0] * v2[..., 0] + v1[..., 1] * v2[..., 1]
-    cross = v1[..., 0] * v2[..., 1] - v1[..., 1] * v2[..., 0]
-    return dot / norm, cross / norm
-
-
 def relative_pose_encoding(
     ctrs: torch.Tensor, vecs: torch.Tensor, radius: float = RADIUS
 ) -> torch.Tensor:
@@ -41,11 +33,21 @@ def relative_pose_encoding(
     squeeze = ctrs.dim() == 2
     if squeeze:
         ctrs, vecs = ctrs[None], vecs[None]
-    v_key = vecs[:, :, None]  # token a (rows)
-    v_query = vecs[:, None, :]  # token b (columns)
-    offset = ctrs[:, None, :] - ctrs[:, :, None]  # [B, a, b] = c_b - c_a
-    cos1, sin1 = _cos_sin(v_query, v_key)
-    cos2, sin2 = _cos_sin(v_query.expand_as(offset), offset)
-    dist = offset.norm(dim=-1) * 2.0 / radius
-    rpe = torch.stack([cos1, sin1, cos2, sin2, dist], dim=1)
+    vx, vy = vecs[..., 0], vecs[..., 1]
+    vnorm = vecs.norm(dim=-1)  # [B, N]
+    # channel 0/1: angle from v_b (columns) to v_a (rows)
+    denom1 = vnorm[:, :, None] * vnorm[:, None, :] + EPS
+    dot1 = vx[:, :, None] * vx[:, None, :] + vy[:, :, None] * vy[:, None, :]
+    cross1 = vx[:, None, :] * vy[:, :, None] - vy[:, None, :] * vx[:, :, None]
+    # channel 2/3: angle from v_b to d = c_b - c_a
+    dx = ctrs[:, None, :, 0] - ctrs[:, :, None, 0]
+    dy = ctrs[:, None, :, 1] - ctrs[:, :, None, 1]
+    dist = torch.sqrt(dx * dx + dy * dy)
+    denom2 = vnorm[:, None, :] * dist + EPS
+    dot2 = vx[:, None, :] * dx + vy[:, None, :] * dy
+    cross2 = vx[:, None, :] * dy - vy[:, None, :] * dx
+    rpe = torch.stack(
+        [dot1 / denom1, cross1 / denom1, dot2 / denom2, cross2 / denom2, dist * (2.0 / radius)],
+        dim=1,
+    )
     return rpe[0] if squeeze else rpe

@@ -1,0 +1,83 @@
+"""The ``synthetic`` dataset: files written by ``trajbench data synth``, read by the real adapters.
+
+The generator writes genuine Argoverse-format files, so reading them needs no special code: this
+adapter only finds out which format a root holds (AV2 scenario folders, or AV1 ``data/*.csv``
+with a ``map_files/`` folder beside the splits) and delegates to `Av2Adapter` or `Av1Adapter`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from trajbench.adapter import DatasetAdapter
+from trajbench.registry import DATASETS
+from trajbench.scene import Scene
+
+
+@dataclass(frozen=True)
+class SyntheticConfig:
+    """Options of the synthetic reader: ``format`` is "auto", "av2" or "av1"."""
+
+    format: str = "auto"
+
+
+def detect_format(root: Path, split: str) -> str:
+    """``"av2"`` or ``"av1"`` from the files under ``root/split``."""
+    folder = Path(root) / split
+    if next(folder.glob("*/scenario_*.parquet"), None) is not None:
+        return "av2"
+    if next(folder.glob("data/*.csv"), None) is not None or next(folder.glob("*.csv"), None):
+        return "av1"
+    raise FileNotFoundError(f"{folder}: neither AV2 scenario folders nor AV1 CSVs found")
+
+
+class SyntheticAdapter(DatasetAdapter):
+    """Reads `trajbench data synth` output in either format through the real adapters."""
+
+    name = "synthetic"
+
+    def __init__(self, config: SyntheticConfig | None = None) -> None:
+        self.config = config or SyntheticConfig()
+        self._delegates: dict[tuple[str, str], DatasetAdapter] = {}
+
+    def _delegate(self, root: Path, split: str) -> DatasetAdapter:
+        fmt = self.config.format
+        if fmt == "auto":
+            fmt = detect_format(root, split)
+        key = (fmt, str(root))
+        if key not in self._delegates:
+            if fmt == "av2":
+                from trajbench.datasets.argoverse2 import Av2Adapter
+
+                self._delegates[key] = Av2Adapter()
+            elif fmt == "av1":
+                from trajbench.datasets.argoverse1 import Av1Adapter
+
+                maps = Path(root) / "map_files"
+                self._delegates[key] = Av1Adapter(map_dir=maps if maps.is_dir() else None)
+            else:
+                raise ValueError(f"unknown synthetic format {fmt!r}; use auto, av2 or av1")
+        return self._delegates[key]
+
+    def scenario_files(self, root: Path, split: str) -> list[Path]:
+        return self._delegate(Path(root), split).scenario_files(root, split)
+
+    def data_format(self, root: Path, split: str) -> str:
+        return self._delegate(Path(root), split).name
+
+    def load(self, path: Path, split: str) -> Scene:
+        path = Path(path)
+        root = path.parents[2] if path.suffix == ".parquet" or path.parent.name == "data" \
+            else path.parents[1]
+        return self._delegate(root, split).load(path, split)
+
+    def fingerprint(self) -> str:
+        delegates = sorted({d.fingerprint() for d in self._delegates.values()})
+        return f"synthetic[{self.config.format}]:{','.join(delegates)}"
+
+
+@DATASETS.register("synthetic", config=SyntheticConfig)
+def synthetic_adapter(config: SyntheticConfig) -> SyntheticAdapter:
+    """Procedural synthetic data (`trajbench data synth`), AV2 or AV1 format, auto-detected."""
+    return SyntheticAdapter(config)

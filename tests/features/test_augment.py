@@ -1,0 +1,96 @@
+"""Mirror augmentation: the fixed mirror equals featurising the mirrored scene; reference mode
+reproduces the official inconsistency."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scene_factory import make_scene, straight
+
+from trajbench.features.augment import mirror
+from trajbench.features.builder import build_features
+from trajbench.features.config import FeatureConfig
+from trajbench.scene import LaneMarkType, LaneSegment, ObjectType, TrackCategory, TurnDirection
+
+
+def flip_lane(lane: LaneSegment) -> LaneSegment:
+    f = np.array([1.0, -1.0])
+    return LaneSegment(
+        id=lane.id, centerline=lane.centerline * f, lane_type=lane.lane_type,
+        is_intersection=lane.is_intersection,
+        turn_direction={TurnDirection.LEFT: TurnDirection.RIGHT,
+                        TurnDirection.RIGHT: TurnDirection.LEFT}.get(lane.turn_direction,
+                                                                     lane.turn_direction),
+        has_traffic_control=lane.has_traffic_control, left_neighbor=lane.right_neighbor,
+        right_neighbor=lane.left_neighbor, left_mark=lane.right_mark, right_mark=lane.left_mark,
+        predecessors=lane.predecessors, successors=lane.successors)
+
+
+def scenes(layout: str, flip: bool):
+    """A scene in the city frame whose focal agent sits at the origin heading +x, so that the
+    scene frame is the city frame and mirroring the city mirrors the scene."""
+    f = np.array([1.0, -1.0]) if flip else np.ones(2)
+    observed, future = (20, 30) if layout == "av1" else (50, 60)
+    t = observed + future
+    v = np.array([4.0, 0.0])
+    focal = straight(t, start=-v * 0.1 * (observed - 1), velocity=v)
+    other = straight(t, start=(5.0, 6.0), velocity=(2.0, 1.0))
+    lanes = (
+        LaneSegment(id=1, centerline=np.array([[-30.0, 0.0], [0.0, 0.5], [30.0, 4.0]]),
+                    left_neighbor=2, turn_direction=TurnDirection.LEFT,
+                    has_traffic_control=False, left_mark=LaneMarkType.DASHED_WHITE,
+                    right_mark=LaneMarkType.SOLID_WHITE),
+        LaneSegment(id=2, centerline=np.array([[-30.0, 3.5], [30.0, 7.0]]), right_neighbor=1,
+                    turn_direction=TurnDirection.NONE, has_traffic_control=True,
+                    left_mark=LaneMarkType.DOUBLE_SOLID_YELLOW,
+                    right_mark=LaneMarkType.DASHED_WHITE),
+    )
+    if flip:
+        lanes = tuple(flip_lane(lane) for lane in lanes)
+    kwargs = {}
+    if layout == "av2":
+        kwargs["headings"] = [np.zeros(t), np.full(t, np.arctan2(1, 2) * f[1])]
+        kwargs["velocities"] = [np.tile(v, (t, 1)), np.tile(np.array([2.0, 1.0]) * f, (t, 1))]
+    return make_scene([focal * f, other * f], lanes=lanes, dataset=layout, observed=observed,
+                      future=future, categories=[TrackCategory.FOCAL, TrackCategory.SCORED],
+                      types=[ObjectType.VEHICLE, ObjectType.CYCLIST], **kwargs)
+
+
+@pytest.mark.parametrize("layout", ["av1", "av2"])
+def test_fixed_mirror_equals_features_of_the_mirrored_scene(layout):
+    cfg = FeatureConfig.for_dataset(layout)
+    plain = build_features(scenes(layout, flip=False), cfg).arrays
+    flipped = build_features(scenes(layout, flip=True), cfg).arrays
+    mirrored = mirror(plain, layout, "fixed")
+    for key, expected in flipped.items():
+        if key.startswith("scene/"):
+            continue
+        assert np.allclose(mirrored[key], expected, atol=1e-4), key
+    assert not np.allclose(mirrored["agents/history_sc"], plain["agents/history_sc"])
+
+
+@pytest.mark.parametrize("layout", ["av1", "av2"])
+def test_reference_mirror_leaves_scene_centric_inputs_unmirrored(layout):
+    cfg = FeatureConfig.for_dataset(layout)
+    plain = build_features(scenes(layout, flip=False), cfg).arrays
+    flipped = build_features(scenes(layout, flip=True), cfg).arrays
+    ref = mirror(plain, layout, "reference")
+    for key in ("agents/history", "agents/future", "agents/ctrs", "agents/vecs", "lanes/ctrs",
+                "lanes/vecs"):
+        assert np.allclose(ref[key], flipped[key], atol=1e-4), key
+    assert np.array_equal(ref["agents/history_sc"], plain["agents/history_sc"])
+    assert np.array_equal(ref["agents/future_sc"], plain["agents/future_sc"])
+    assert np.array_equal(ref["lanes/features_sc"][..., :2], plain["lanes/features_sc"][..., :2])
+    if layout == "av1":  # the turn one-hot is not swapped (channels 4, 5 of lanes/features)
+        assert np.array_equal(ref["lanes/features"][..., 4:6], plain["lanes/features"][..., 4:6])
+        assert not np.array_equal(ref["lanes/features"][..., 4:6],
+                                  flipped["lanes/features"][..., 4:6])
+    # neighbour flags do swap in both modes
+    assert np.array_equal(ref["lanes/features"][..., -2:], flipped["lanes/features"][..., -2:])
+
+
+def test_mirror_does_not_modify_its_input():
+    arrays = build_features(scenes("av1", flip=False)).arrays
+    before = {k: v.copy() for k, v in arrays.items()}
+    mirror(arrays, "av1", "fixed")
+    assert all(np.array_equal(before[k], arrays[k]) for k in arrays)

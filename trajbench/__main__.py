@@ -1,0 +1,5 @@
+import sys
+
+from trajbench.cli import main
+
+sys.exit(main())
