@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pyarrow.parquet as pq
 from av2.datasets.motion_forecasting.data_schema import ArgoverseScenario
 from av2.datasets.motion_forecasting.scenario_serialization import (
     load_argoverse_scenario_parquet,
@@ -71,20 +72,48 @@ class Av2Adapter(DatasetAdapter):
             raise SceneError(path, "scenario parquet file does not exist")
         if not map_path.is_file():
             raise SceneError(path, f"missing map archive {map_path.name} beside the scenario")
+        check_parquet(path)
         try:
             scenario = load_argoverse_scenario_parquet(path)
-        except KeyError as exc:
-            raise SceneError(path, f"parquet lacks a required column {exc}") from exc
-        except ValueError as exc:
-            raise SceneError(path, f"invalid scenario content: {exc}") from exc
-        except Exception as exc:  # pyarrow raises a zoo of errors on damaged files
-            raise SceneError(path, f"unreadable parquet ({type(exc).__name__}: {exc})") from exc
+        except Exception as exc:  # anything left is malformed content
+            reason = f"invalid scenario content ({type(exc).__name__}: {exc})"
+            raise SceneError(path, reason) from exc
         try:
             static_map = ArgoverseStaticMap.from_json(map_path)
         except Exception as exc:
             reason = f"unreadable map archive ({type(exc).__name__}: {exc})"
             raise SceneError(map_path, reason) from exc
         return scenario_to_scene(scenario, static_map, split, source=path)
+
+
+REQUIRED_COLUMNS = (
+    "observed", "track_id", "object_type", "object_category", "timestep", "position_x",
+    "position_y", "heading", "velocity_x", "velocity_y", "scenario_id", "start_timestamp",
+    "end_timestamp", "num_timestamps", "focal_track_id", "city",
+)
+OBJECT_TYPES = frozenset(t.value for t in ObjectType)
+
+
+def check_parquet(path: Path) -> None:
+    """Fail early, naming the problem, on files av2's loader would reject obscurely.
+
+    Reads only the footer and the ``object_type`` column: unreadable file, missing columns, no
+    rows, unknown object types.
+    """
+    try:
+        parquet = pq.ParquetFile(path)
+    except Exception as exc:  # pyarrow raises a zoo of errors on damaged files
+        raise SceneError(path, f"unreadable parquet ({type(exc).__name__}: {exc})") from exc
+    columns = set(parquet.schema_arrow.names)
+    missing = [c for c in REQUIRED_COLUMNS if c not in columns]
+    if missing:
+        raise SceneError(path, f"parquet lacks a required column: {', '.join(missing)}")
+    if parquet.metadata.num_rows == 0:
+        raise SceneError(path, "missing focal track: the scenario has no rows")
+    types = set(parquet.read(columns=["object_type"]).column(0).unique().to_pylist())
+    unknown = sorted(str(t) for t in types - OBJECT_TYPES)
+    if unknown:
+        raise SceneError(path, f"unknown object type(s) {', '.join(map(repr, unknown))}")
 
 
 def scenario_to_scene(

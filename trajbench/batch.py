@@ -74,7 +74,7 @@ class SceneDataset(Dataset):
 
 
 def _pad(parts: Sequence[np.ndarray], width: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Stack ragged ``[n_i, ...]`` arrays into ``[B, width, ...]`` (zeros) and a ``[B, width]`` mask."""
+    """Stack ragged ``[n_i, ...]`` arrays into zero-padded ``[B, width, ...]`` plus a mask."""
     counts = np.array([len(p) for p in parts])
     flat = torch.from_numpy(np.concatenate(parts, axis=0))
     b = len(parts)

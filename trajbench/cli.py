@@ -56,8 +56,9 @@ def cmd_synth(args: argparse.Namespace) -> int:
 
     report = generate(args.format, Path(args.out), args.scenes, seed=args.seed, split=args.split,
                       workers=args.workers, progress=not args.no_progress)
-    print(f"wrote {args.scenes} {args.format} scenes ({args.split}) to {Path(args.out) / args.split}"
-          f" in {report.seconds:.1f} s")
+    folder = Path(args.out) / args.split
+    print(f"wrote {args.scenes} {args.format} scenes ({args.split}) to {folder} in "
+          f"{report.seconds:.1f} s")
     return 0
 
 
@@ -112,8 +113,11 @@ def _guess_split(path: Path, dataset: str) -> str:
     if dataset == "av2":
         import pyarrow.parquet as pq
 
-        steps = pq.read_table(path, columns=["timestep"]).column("timestep")
-        return "test" if len(steps) and max(steps.to_pylist()) < 50 else "val"
+        try:
+            steps = pq.read_table(path, columns=["timestep"]).column("timestep").to_pylist()
+        except Exception:  # the adapter reports unreadable files properly
+            return "val"
+        return "test" if steps and max(steps) < 50 else "val"
     return "val"
 
 

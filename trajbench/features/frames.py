@@ -48,7 +48,7 @@ class SceneFrame:
 
 
 def displacement_heading(positions: np.ndarray, last_observed: int) -> np.ndarray:
-    """``[N]`` angle of ``positions[:, t_o] - positions[:, 0]`` for padded ``positions [N, T, 2]``."""
+    """``[N]`` angle of ``p[:, t_o] - p[:, 0]`` for padded positions ``p [N, T, 2]``."""
     d = positions[:, last_observed] - positions[:, 0]
     return np.arctan2(d[:, 1], d[:, 0])
 

@@ -33,21 +33,21 @@ def relative_pose_encoding(
     squeeze = ctrs.dim() == 2
     if squeeze:
         ctrs, vecs = ctrs[None], vecs[None]
+    b, n, _ = ctrs.shape
+    out = ctrs.new_empty((b, 5, n, n))
     vx, vy = vecs[..., 0], vecs[..., 1]
     vnorm = vecs.norm(dim=-1)  # [B, N]
-    # channel 0/1: angle from v_b (columns) to v_a (rows)
-    denom1 = vnorm[:, :, None] * vnorm[:, None, :] + EPS
-    dot1 = vx[:, :, None] * vx[:, None, :] + vy[:, :, None] * vy[:, None, :]
-    cross1 = vx[:, None, :] * vy[:, :, None] - vy[:, None, :] * vx[:, :, None]
-    # channel 2/3: angle from v_b to d = c_b - c_a
+    perp = torch.stack([-vy, vx], dim=-1)  # v rotated by +90 deg
+    # channels 0/1: angle from v_b (columns) to v_a (rows)
+    denom = torch.baddbmm(ctrs.new_full((1, 1, 1), EPS), vnorm[:, :, None], vnorm[:, None, :])
+    torch.div(torch.bmm(vecs, vecs.transpose(1, 2)), denom, out=out[:, 0])
+    torch.div(torch.bmm(vecs, perp.transpose(1, 2)), denom, out=out[:, 1])
+    # channels 2/3: angle from v_b to d = c_b - c_a; channel 4: |d| * 2 / radius
     dx = ctrs[:, None, :, 0] - ctrs[:, :, None, 0]
     dy = ctrs[:, None, :, 1] - ctrs[:, :, None, 1]
-    dist = torch.sqrt(dx * dx + dy * dy)
-    denom2 = vnorm[:, None, :] * dist + EPS
-    dot2 = vx[:, None, :] * dx + vy[:, None, :] * dy
-    cross2 = vx[:, None, :] * dy - vy[:, None, :] * dx
-    rpe = torch.stack(
-        [dot1 / denom1, cross1 / denom1, dot2 / denom2, cross2 / denom2, dist * (2.0 / radius)],
-        dim=1,
-    )
-    return rpe[0] if squeeze else rpe
+    dist = torch.hypot(dx, dy, out=out[:, 4])
+    denom = torch.mul(dist, vnorm[:, None, :], out=denom).add_(EPS)
+    torch.addcmul(dx * vx[:, None, :], dy, vy[:, None, :], out=out[:, 2]).div_(denom)
+    torch.addcmul(dy * vx[:, None, :], dx, -vy[:, None, :], out=out[:, 3]).div_(denom)
+    out[:, 4].mul_(2.0 / radius)
+    return out[0] if squeeze else out
