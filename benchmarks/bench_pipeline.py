@@ -9,7 +9,7 @@ Measures, in one run so that ratios are comparable:
 * preprocess throughput (scenes/s) on the real AV2 samples (val + test + fixture-variant) and on
   ``--synthetic`` generated AV2 scenes, split into load (adapter) and feature time;
 * cache bytes per scene (shard files / scenes) and the largest feature keys;
-* batch collation time (``collate_scenes``, with and without the RPE) for batch sizes 16 / 64.
+* dataset item time (shard read + assemble, plain and mirrored) and batch collation time (``collate_scenes``, with and without the RPE) for batch sizes 16 / 64.
 """
 
 from __future__ import annotations
@@ -53,6 +53,17 @@ def cache_bytes(cache_dir: Path) -> tuple[float, dict[str, float]]:
         for key, arr in cache.arrays(i).items():
             per_key[key] = per_key.get(key, 0.0) + arr.nbytes
     return total / len(cache), {k: v / len(cache) for k, v in per_key.items()}
+
+
+def time_getitem(cache_dir: Path, mirror_mode: str | None) -> float:
+    """Median seconds of ``SceneDataset[i]`` (shard read + mirror + assemble)."""
+    ds = SceneDataset(cache_dir, mirror_mode=mirror_mode, mirror_prob=1.0)
+    times = []
+    for i in range(len(ds)):
+        t0 = time.perf_counter()
+        ds[i]
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
 
 
 def time_collate(cache_dir: Path, batch_size: int, with_rpe: bool, repeats: int = 5) -> float:
@@ -112,6 +123,8 @@ def main() -> None:
               f"{seconds:.2f} s = {report.succeeded / seconds:.1f} scenes/s; cache "
               f"{per_scene / 1024:.0f} KiB/scene (largest: "
               + ", ".join(f"{k} {v / 1024:.0f} KiB" for k, v in top) + ")")
+        print(f"  load + assemble one scene: {1000 * time_getitem(report.cache_dir, None):.2f} ms"
+              f" ({1000 * time_getitem(report.cache_dir, 'fixed'):.2f} ms mirrored)")
         for bs in (16, 64):
             with_rpe = time_collate(report.cache_dir, bs, True)
             without = time_collate(report.cache_dir, bs, False)

@@ -14,10 +14,11 @@ import numpy as np
 import pytest
 from bad_inputs import AV2_CASES, make_av1_corpus, make_av2_corpus
 
+from trajbench.batch import SceneDataset
 from trajbench.cache import FeatureCache
 from trajbench.datasets.argoverse1 import Av1Adapter
 from trajbench.datasets.argoverse2 import Av2Adapter
-from trajbench.features.builder import build_features
+from trajbench.features.builder import build_primitives
 from trajbench.preprocess import preprocess
 
 
@@ -35,7 +36,7 @@ def test_bad_av2_inputs_are_reported_and_skipped(av2_root, tmp_path):
                for f in report.failures)
     cache = FeatureCache(report.cache_dir)
     assert len(cache) == 1 and cache.meta(0)["source"].endswith("scenario_one-lane.parquet")
-    assert cache.arrays(0)["lanes/ctrs"].shape[0] >= 1
+    assert cache.arrays(0)["lanes/samples"].shape[0] >= 1
     assert "failed: 7" in report.summary()
     index = json.loads((report.cache_dir / "index.json").read_text())
     assert index["failed"] == len(AV2_CASES)
@@ -49,7 +50,7 @@ def test_bad_av1_csv_is_reported_and_skipped(shared_data, tmp_path):
     assert (report.succeeded, report.failed) == (1, 1)
     assert "900001.csv" in report.failures[0]["source"]
     assert "Y" in report.failures[0]["reason"]
-    arrays = FeatureCache(report.cache_dir).arrays(0)
+    _, arrays = SceneDataset(report.cache_dir)[0]
     assert arrays["agents/history"].shape[1:] == (3, 20)
     assert arrays["lanes/features"].shape == (0, 10, 10)  # no map: every consumer copes
 
@@ -103,7 +104,7 @@ def test_resume_after_kill_9(av2_root, tmp_path):
     files = Av2Adapter().scenario_files(root, "val")
     assert len(cache) == len(files) == 95
     for i in (0, written_before - 1, written_before, 94):  # either side of the kill
-        expected = build_features(Av2Adapter().load(files[i], "val"))
+        expected = build_primitives(Av2Adapter().load(files[i], "val"))
         assert cache.meta(i) == expected.meta
         got = cache.arrays(i)
         assert got.keys() == expected.arrays.keys()

@@ -31,13 +31,14 @@ from torch.utils.data import DataLoader, Dataset
 
 from trajbench.cache import FeatureCache
 from trajbench.features.augment import MirrorMode, mirror
+from trajbench.features.builder import assemble
 from trajbench.features.rpe import relative_pose_encoding
 
 Sample = tuple[dict[str, Any], dict[str, np.ndarray]]
 
 
 class SceneDataset(Dataset):
-    """Scenes of a feature cache as ``(meta, arrays)`` samples.
+    """Scenes of a feature cache as ``(meta, arrays)`` samples of assembled reference tensors.
 
     Args:
         cache: a `FeatureCache` or its directory.
@@ -49,7 +50,8 @@ class SceneDataset(Dataset):
     def __init__(self, cache: FeatureCache | str, mirror_mode: MirrorMode | None = None,
                  mirror_prob: float = 0.3, seed: int = 0) -> None:
         self.cache = cache if isinstance(cache, FeatureCache) else FeatureCache(cache)
-        self.layout = self.cache.feature_config.layout
+        self.config = self.cache.feature_config
+        self.layout = self.config.layout
         self.mirror_mode = mirror_mode
         self.mirror_prob = mirror_prob
         self.seed = seed
@@ -62,15 +64,16 @@ class SceneDataset(Dataset):
         return len(self.cache)
 
     def __getitem__(self, index: int) -> Sample:
-        meta, arrays = dict(self.cache.meta(index)), self.cache.arrays(index)
+        meta, prims = dict(self.cache.meta(index)), self.cache.arrays(index)
+        ac = sc = prims
         mirrored = False
         if self.mirror_mode is not None:
             rng = np.random.default_rng([self.seed, self.epoch, index])
             mirrored = bool(rng.random() < self.mirror_prob)
             if mirrored:
-                arrays = mirror(arrays, self.layout, self.mirror_mode)
+                ac, sc = mirror(prims, self.layout, self.mirror_mode)
         meta["mirrored"] = mirrored
-        return meta, arrays
+        return meta, assemble(ac, self.config, sc)
 
 
 def _pad(parts: Sequence[np.ndarray], width: int) -> tuple[torch.Tensor, torch.Tensor]:

@@ -33,7 +33,7 @@ from trajbench.cache import (
     shard_path,
     write_shard,
 )
-from trajbench.features.builder import build_features
+from trajbench.features.builder import build_primitives
 from trajbench.features.config import FeatureConfig
 from trajbench.scene import SceneError
 
@@ -78,7 +78,7 @@ def _process_shard(
     failures: list[dict[str, str]] = []
     for file in files:
         try:
-            feats = build_features(adapter.load(Path(file), split), config)
+            feats = build_primitives(adapter.load(Path(file), split), config)
         except SceneError as exc:
             failures.append({"source": exc.source, "reason": exc.reason})
             continue

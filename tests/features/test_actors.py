@@ -8,7 +8,12 @@ import numpy as np
 import pytest
 from scene_factory import make_scene, straight
 
-from trajbench.features.actors import build_actor_arrays, scene_frame, select_actors
+from trajbench.features.actors import (
+    actor_primitives,
+    assemble_actors,
+    scene_frame,
+    select_actors,
+)
 from trajbench.features.config import FeatureConfig
 from trajbench.features.frames import nearest_neighbour_pad
 from trajbench.scene import LaneSegment, ObjectType, TrackCategory
@@ -19,6 +24,11 @@ def test_nearest_neighbour_pad_forward_then_backward():
     valid = np.array([[False, True, False, True, False]])
     padded = nearest_neighbour_pad(values, valid)
     assert padded[0, :, 0].tolist() == [1.0, 1.0, 1.0, 3.0, 3.0]
+
+
+def build_actor_arrays(scene, cfg, frame, selected):
+    prims = actor_primitives(scene, cfg, frame, selected)
+    return assemble_actors(prims, prims, cfg)
 
 
 def av1_scene():

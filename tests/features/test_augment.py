@@ -8,7 +8,7 @@ import pytest
 from scene_factory import make_scene, straight
 
 from trajbench.features.augment import mirror
-from trajbench.features.builder import build_features
+from trajbench.features.builder import assemble, build_features, build_primitives
 from trajbench.features.config import FeatureConfig
 from trajbench.scene import LaneMarkType, LaneSegment, ObjectType, TrackCategory, TurnDirection
 
@@ -59,9 +59,11 @@ def scenes(layout: str, flip: bool):
 @pytest.mark.parametrize("layout", ["av1", "av2"])
 def test_fixed_mirror_equals_features_of_the_mirrored_scene(layout):
     cfg = FeatureConfig.for_dataset(layout)
-    plain = build_features(scenes(layout, flip=False), cfg).arrays
+    prims = build_primitives(scenes(layout, flip=False), cfg).arrays
+    plain = assemble(prims, cfg)
     flipped = build_features(scenes(layout, flip=True), cfg).arrays
-    mirrored = mirror(plain, layout, "fixed")
+    ac, sc = mirror(prims, layout, "fixed")
+    mirrored = assemble(ac, cfg, sc)
     for key, expected in flipped.items():
         if key.startswith("scene/"):
             continue
@@ -72,15 +74,19 @@ def test_fixed_mirror_equals_features_of_the_mirrored_scene(layout):
 @pytest.mark.parametrize("layout", ["av1", "av2"])
 def test_reference_mirror_leaves_scene_centric_inputs_unmirrored(layout):
     cfg = FeatureConfig.for_dataset(layout)
-    plain = build_features(scenes(layout, flip=False), cfg).arrays
+    prims = build_primitives(scenes(layout, flip=False), cfg).arrays
+    plain = assemble(prims, cfg)
     flipped = build_features(scenes(layout, flip=True), cfg).arrays
-    ref = mirror(plain, layout, "reference")
+    ac, sc = mirror(prims, layout, "reference")
+    ref = assemble(ac, cfg, sc)
     for key in ("agents/history", "agents/future", "agents/ctrs", "agents/vecs", "lanes/ctrs",
                 "lanes/vecs"):
         assert np.allclose(ref[key], flipped[key], atol=1e-4), key
-    assert np.array_equal(ref["agents/history_sc"], plain["agents/history_sc"])
+    assert np.allclose(ref["agents/history_sc"], plain["agents/history_sc"])
     assert np.array_equal(ref["agents/future_sc"], plain["agents/future_sc"])
     assert np.array_equal(ref["lanes/features_sc"][..., :2], plain["lanes/features_sc"][..., :2])
+    assert not np.allclose(ref["lanes/features_sc"][..., :2],
+                           flipped["lanes/features_sc"][..., :2])
     if layout == "av1":  # the turn one-hot is not swapped (channels 4, 5 of lanes/features)
         assert np.array_equal(ref["lanes/features"][..., 4:6], plain["lanes/features"][..., 4:6])
         assert not np.array_equal(ref["lanes/features"][..., 4:6],
@@ -89,8 +95,14 @@ def test_reference_mirror_leaves_scene_centric_inputs_unmirrored(layout):
     assert np.array_equal(ref["lanes/features"][..., -2:], flipped["lanes/features"][..., -2:])
 
 
-def test_mirror_does_not_modify_its_input():
-    arrays = build_features(scenes("av1", flip=False)).arrays
+@pytest.mark.parametrize("mode", ["fixed", "reference"])
+def test_mirror_does_not_modify_its_input(mode):
+    arrays = build_primitives(scenes("av2", flip=False)).arrays
     before = {k: v.copy() for k, v in arrays.items()}
-    mirror(arrays, "av1", "fixed")
+    mirror(arrays, "av2", mode)
     assert all(np.array_equal(before[k], arrays[k]) for k in arrays)
+
+
+def test_unknown_mode():
+    with pytest.raises(ValueError, match="unknown mirror mode"):
+        mirror(build_primitives(scenes("av1", flip=False)).arrays, "av1", "sideways")

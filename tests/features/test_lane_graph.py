@@ -6,8 +6,8 @@ import numpy as np
 
 from trajbench.features.config import FeatureConfig
 from trajbench.features.frames import SceneFrame
-from trajbench.features.lane_graph import build_lane_graph
-from trajbench.features.lanes import build_lane_arrays
+from trajbench.features.lane_graph import build_lane_graph, dilate
+from trajbench.features.lanes import lane_primitives
 from trajbench.scene import LaneSegment
 
 IDENTITY = SceneFrame(origin=np.zeros(2), theta=0.0)
@@ -15,8 +15,11 @@ IDENTITY = SceneFrame(origin=np.zeros(2), theta=0.0)
 
 def graph(lanes, **overrides):
     cfg = FeatureConfig.av1(**overrides)
-    arrays = build_lane_arrays(lanes, cfg, IDENTITY)
-    return arrays, build_lane_graph(lanes, arrays, cfg)
+    arrays = lane_primitives(lanes, cfg, IDENTITY)
+    g = build_lane_graph(lanes, arrays, cfg)
+    g.update(dilate(g["lane_graph/suc"], len(arrays["lanes/lane_index"]) * 10,
+                    cfg.lane_graph_scales))
+    return arrays, g
 
 
 def edge_set(edges):

@@ -1,7 +1,8 @@
 """Actor selection and actor tensors (sections 1.1, 1.2 and 1.5; AV2 scene-centric: Appendix C).
 
-Output arrays (float32 unless noted; ``A`` kept actors, ``T_h`` history steps after cropping,
-``T_o``/``T_f`` observed/future steps):
+`actor_primitives` computes the compact arrays the cache stores; `assemble_actors` turns them into
+the reference tensors (float32 unless noted; ``A`` kept actors, ``T_h`` history steps after
+cropping, ``T_o``/``T_f`` observed/future steps):
 
 ===========================  ======================  =============================================
 key                          shape                   content / frame
@@ -129,66 +130,100 @@ def _far_from_map(scene: Scene, order: np.ndarray, threshold: float, first: int)
     return near.min(axis=1) > threshold
 
 
-def build_actor_arrays(
+def actor_primitives(
     scene: Scene, config: FeatureConfig, frame: SceneFrame, selected: np.ndarray
 ) -> dict[str, np.ndarray]:
-    """All ``agents/*`` arrays for the kept actors (see the module table)."""
+    """The compact per-actor arrays the cache stores (scene frame, nearest-neighbour padded).
+
+    ``agents/pos [A, T, 2]``, ``agents/valid [A, T]``, ``agents/theta [A]`` (local-frame angle),
+    ``agents/category``, ``agents/type``, ``agents/is_av`` and, for the AV2 layout when the scene
+    has them, ``agents/heading [A, T]`` and ``agents/velocity [A, T_o, 2]`` (zero padded).
+    `assemble_actors` turns them into the reference tensors.
+    """
     tracks = scene.tracks
-    t_obs, t_o, crop = config.observed_steps, config.observed_steps - 1, config.crop_steps
+    t_obs, t_o = config.observed_steps, config.observed_steps - 1
     valid = tracks.valid[selected]
     pos_sc = to_frame(nearest_neighbour_pad(tracks.positions[selected], valid), frame.origin,
                       frame.rot)  # [A, T, 2]
-    has_heading = config.layout == "av2" and tracks.headings is not None
-    if has_heading:
+    out: dict[str, np.ndarray] = {}
+    if config.layout == "av2" and tracks.headings is not None:
         head_sc = nearest_neighbour_pad(tracks.headings[selected], valid) - frame.theta
         thetas = head_sc[:, t_o]
+        vel = np.where(valid[:, :t_obs, None], tracks.velocities[selected, :t_obs], 0.0)
+        out["agents/heading"] = head_sc.astype(np.float32)
+        out["agents/velocity"] = (vel @ frame.rot).astype(np.float32)
     else:
         thetas = displacement_heading(pos_sc, t_o)
+    av = av_index(scene)
+    out.update({
+        "agents/pos": pos_sc.astype(np.float32),
+        "agents/valid": valid,
+        "agents/theta": thetas.astype(np.float32),
+        "agents/category": tracks.categories[selected].astype(np.int8),
+        "agents/type": np.array([TYPE_INDEX[tracks.object_types[i]] for i in selected],
+                                dtype=np.int8),
+        "agents/is_av": selected == (av if av is not None else -1),
+    })
+    return out
+
+
+def _channels(xy, heading, velocity, type_bits, flag):
+    """AV2 per-step layout: xy (2), cos/sin heading (2), velocity (2), 7 type bits, flag."""
+    return np.concatenate([xy, np.cos(heading)[..., None], np.sin(heading)[..., None], velocity,
+                           type_bits, flag[..., None]], axis=-1)
+
+
+def assemble_actors(
+    ac: dict[str, np.ndarray], sc: dict[str, np.ndarray], config: FeatureConfig
+) -> dict[str, np.ndarray]:
+    """Reference ``agents/*`` tensors (module table) from `actor_primitives`.
+
+    `ac` feeds everything agent-centric (local frames, targets, centres); `sc` feeds the
+    scene-centric inputs and targets. They are the same dict except under the reference
+    mirror, which leaves the scene-centric side unmirrored.
+    """
+    t_obs, t_o, crop = config.observed_steps, config.observed_steps - 1, config.crop_steps
+    pos_sc = ac["agents/pos"].astype(np.float64)
+    valid = ac["agents/valid"]
+    thetas = ac["agents/theta"].astype(np.float64)
     ctrs, vecs, rots = agent_frames(pos_sc, thetas, t_o)
     pos_local = to_agent_frames(pos_sc, ctrs, rots)
-    flag = valid.astype(np.float32)
-
-    types = np.array([TYPE_INDEX[tracks.object_types[i]] for i in selected], dtype=np.int8)
-    av = av_index(scene)
+    flag = valid.astype(np.float64)
+    types = ac["agents/type"]
     out: dict[str, np.ndarray] = {
         "agents/past": pos_local[:, :t_obs],
         "agents/past_mask": valid[:, :t_obs],
         "agents/future": pos_local[:, t_obs:],
-        "agents/future_sc": pos_sc[:, t_obs:],
+        "agents/future_sc": sc["agents/pos"][:, t_obs:],
         "agents/future_mask": valid[:, t_obs:],
         "agents/ctrs": ctrs,
         "agents/vecs": vecs,
-        "agents/category": tracks.categories[selected].astype(np.int8),
+        "agents/category": ac["agents/category"],
         "agents/type": types,
-        "agents/is_av": selected == (av if av is not None else -1),
+        "agents/is_av": ac["agents/is_av"],
         "agents/yaw_loss_mask": np.isin(types, YAW_TYPES),
     }
     if config.layout == "av1":
         local = np.concatenate([pos_local[:, :t_obs], flag[:, :t_obs, None]], axis=-1)
-        scene_c = np.concatenate([pos_sc[:, :t_obs], flag[:, :t_obs, None]], axis=-1)
+        sc_pos = sc["agents/pos"][:, :t_obs].astype(np.float64)
+        scene_c = np.concatenate([sc_pos, flag[:, :t_obs, None]], axis=-1)
     else:
-        if has_heading:
-            vel = np.where(valid[..., None], tracks.velocities[selected], 0.0)
-            vel_sc = vel @ frame.rot
-            head_local = head_sc - thetas[:, None]
-        else:  # a scene without headings in the AV2 layout: derive nothing, leave zeros
-            vel_sc = np.zeros_like(pos_sc)
-            head_sc = np.zeros(valid.shape)
-            head_local = head_sc
-        vel_local = rotate_vectors(vel_sc, rots)
-        type_bits = np.eye(NUM_TYPES, dtype=np.float32)[types][:, None] * flag[..., None]
+        type_bits = np.eye(NUM_TYPES)[types][:, None] * flag[:, :t_obs, None]
+        if "agents/heading" in ac:
+            head_local = ac["agents/heading"].astype(np.float64) - thetas[:, None]
+            vel_local = rotate_vectors(ac["agents/velocity"].astype(np.float64), rots)
+            head_sc = sc["agents/heading"][:, :t_obs].astype(np.float64)
+            vel_sc = sc["agents/velocity"].astype(np.float64)
+            out["agents/future_heading"] = wrap_angle(head_local[:, t_obs:])
+        else:  # no headings in the data (e.g. AV1 scenes in the AV2 layout): zeros
+            head_local = np.zeros(valid.shape)
+            head_sc = np.zeros((len(valid), t_obs))
+            vel_local = vel_sc = np.zeros((len(valid), t_obs, 2))
         disp = np.zeros_like(pos_local[:, :t_obs])
         disp[:, 1:] = pos_local[:, 1:t_obs] - pos_local[:, : t_obs - 1]
-
-        def layout(xy, heading, velocity):
-            return np.concatenate(
-                [xy, np.cos(heading)[..., None], np.sin(heading)[..., None], velocity,
-                 type_bits[:, :t_obs], flag[:, :t_obs, None]], axis=-1)
-
-        local = layout(disp, head_local[:, :t_obs], vel_local[:, :t_obs])
-        scene_c = layout(pos_sc[:, :t_obs], head_sc[:, :t_obs], vel_sc[:, :t_obs])
-        if has_heading:
-            out["agents/future_heading"] = wrap_angle(head_local[:, t_obs:])
+        local = _channels(disp, head_local[:, :t_obs], vel_local, type_bits, flag[:, :t_obs])
+        scene_c = _channels(sc["agents/pos"][:, :t_obs].astype(np.float64), head_sc, vel_sc,
+                            type_bits, flag[:, :t_obs])
     out["agents/history"] = np.ascontiguousarray(local[:, crop:].transpose(0, 2, 1))
     out["agents/history_sc"] = np.ascontiguousarray(scene_c[:, crop:].transpose(0, 2, 1))
-    return {k: (v.astype(np.float32) if v.dtype == np.float64 else v) for k, v in out.items()}
+    return {k: (v.astype(np.float32) if v.dtype.kind == "f" else v) for k, v in out.items()}

@@ -1,7 +1,11 @@
 """`Scene` (city frame) → `SceneFeatures`: every array the reference models consume, for one scene.
 
-``SceneFeatures.arrays`` holds the ``agents/*`` (`trajbench.features.actors`), ``lanes/*``
-(`trajbench.features.lanes`) and ``lane_graph/*`` (`trajbench.features.lane_graph`) arrays plus
+Two stages. `build_primitives` computes the compact scene-frame arrays that the cache stores
+(padded tracks, local-frame angles, lane samples and attributes, lane graph); `assemble` turns
+them into the reference tensors (``agents/*`` of `trajbench.features.actors`, ``lanes/*`` of
+`trajbench.features.lanes`), cheaply, at load time and after augmentation, so the cache holds
+about a quarter of the bytes of the assembled tensors. `build_features` does both. Both stages
+carry ``lane_graph/*`` (`trajbench.features.lane_graph`) and
 
 * ``scene/origin [2]`` float64 and ``scene/rot [2, 2]`` float64: the scene frame in the city
   frame (``p_scene = (p_city - origin) @ rot``).
@@ -18,10 +22,15 @@ from typing import Any
 
 import numpy as np
 
-from trajbench.features.actors import build_actor_arrays, scene_frame, select_actors
+from trajbench.features.actors import (
+    actor_primitives,
+    assemble_actors,
+    scene_frame,
+    select_actors,
+)
 from trajbench.features.config import FeatureConfig
-from trajbench.features.lane_graph import build_lane_graph
-from trajbench.features.lanes import build_lane_arrays
+from trajbench.features.lane_graph import build_lane_graph, dilate
+from trajbench.features.lanes import assemble_lanes, lane_primitives
 from trajbench.scene import Scene, SceneError
 
 
@@ -41,8 +50,31 @@ class SceneFeatures:
         return len(self.arrays["lanes/ctrs"])
 
 
+def assemble(
+    ac: dict[str, np.ndarray], config: FeatureConfig, sc: dict[str, np.ndarray] | None = None
+) -> dict[str, np.ndarray]:
+    """Reference tensors from primitives; `sc` (default `ac`) feeds the scene-centric inputs."""
+    sc = ac if sc is None else sc
+    out = assemble_actors(ac, sc, config)
+    out.update(assemble_lanes(ac, sc, config))
+    out.update({k: v for k, v in ac.items() if k.startswith("scene/")})
+    if "lane_graph/suc" in ac:
+        num_nodes = len(ac["lanes/lane_index"]) * config.nodes_per_segment
+        out.update(dilate(ac["lane_graph/suc"], num_nodes, config.lane_graph_scales))
+        out["lane_graph/left"] = ac["lane_graph/left"]
+        out["lane_graph/right"] = ac["lane_graph/right"]
+    return out
+
+
 def build_features(scene: Scene, config: FeatureConfig | None = None) -> SceneFeatures:
-    """Build every feature of `scene` in the layout of `config` (default: the dataset's preset).
+    """Every reference tensor of `scene` in the layout of `config` (default: dataset preset)."""
+    prims = build_primitives(scene, config)
+    config = config or FeatureConfig.for_dataset(scene.meta.dataset)
+    return SceneFeatures(meta=prims.meta, arrays=assemble(prims.arrays, config))
+
+
+def build_primitives(scene: Scene, config: FeatureConfig | None = None) -> SceneFeatures:
+    """The compact arrays of `scene` that the cache stores (see `assemble`).
 
     Raises `SceneError` (naming the scene's source) if the scene does not fit the layout's
     time grid.
@@ -59,8 +91,8 @@ def build_features(scene: Scene, config: FeatureConfig | None = None) -> SceneFe
                          f"layout needs {config.future_steps} (or 0 for test)")
     frame = scene_frame(scene, config)
     selected = select_actors(scene, config)
-    arrays = build_actor_arrays(scene, config, frame, selected)
-    lane_arrays = build_lane_arrays(scene.map.lanes, config, frame)
+    arrays = actor_primitives(scene, config, frame, selected)
+    lane_arrays = lane_primitives(scene.map.lanes, config, frame)
     arrays.update(lane_arrays)
     if config.lane_graph:
         arrays.update(build_lane_graph(scene.map.lanes, lane_arrays, config))

@@ -4,6 +4,9 @@ Nodes are the ``nodes_per_segment`` node centres of every lane segment of `trajb
 lanes` (node ``k`` of segment ``s`` has index ``s * nodes_per_segment + k``). Edges are int32
 ``[E, 2]`` rows ``(u, v)``: information flows from ``v`` to ``u``.
 
+The cache stores the one-hop ``lane_graph/suc`` and ``left`` / ``right``; `dilate` (run by
+`trajbench.features.builder.assemble`) derives:
+
 * ``lane_graph/suc_{i}``: ``v`` is reached from ``u`` by exactly ``2**i`` successor hops
   (``i = 0 .. scales - 1``; LaneGCN's dilations). One hop is: the next node in the segment; the
   first node of the next segment of the same lane; the first node of the first segment of a
@@ -23,13 +26,11 @@ from trajbench.features.config import FeatureConfig
 from trajbench.scene import LaneSegment
 
 
-def node_positions(lane_arrays: dict[str, np.ndarray], config: FeatureConfig):
-    """Scene-frame node centres and unit headings, both ``[S * n, 2]``."""
-    feats = lane_arrays["lanes/features"]
-    u = lane_arrays["lanes/vecs"].astype(np.float64)
-    rot_t = np.stack([np.stack([u[:, 0], u[:, 1]], -1), np.stack([-u[:, 1], u[:, 0]], -1)], -2)
-    ctrs = np.einsum("snj,sji->sni", feats[..., 0:2], rot_t) + lane_arrays["lanes/ctrs"][:, None]
-    vecs = np.einsum("snj,sji->sni", feats[..., 2:4], rot_t)
+def node_positions(lane_arrays: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Scene-frame node centres and unit headings ``[S * n, 2]`` from ``lanes/samples``."""
+    samples = lane_arrays["lanes/samples"].astype(np.float64)
+    ctrs = (samples[:, :-1] + samples[:, 1:]) / 2.0
+    vecs = samples[:, 1:] - samples[:, :-1]
     vecs /= np.maximum(np.linalg.norm(vecs, axis=-1, keepdims=True), 1e-12)
     return ctrs.reshape(-1, 2), vecs.reshape(-1, 2)
 
@@ -82,27 +83,39 @@ def _neighbour_edges(lanes, lane_index, ctrs, vecs, n, side: str, config) -> np.
 def build_lane_graph(
     lanes: tuple[LaneSegment, ...], lane_arrays: dict[str, np.ndarray], config: FeatureConfig
 ) -> dict[str, np.ndarray]:
-    """All ``lane_graph/*`` edge arrays for the segments in `lane_arrays`."""
+    """One-hop edges ``lane_graph/suc``, ``left``, ``right`` (what the cache stores).
+
+    `lane_arrays` are `trajbench.features.lanes.lane_primitives`; `dilate` derives the
+    ``suc_{i}`` / ``pre_{i}`` relations.
+    """
     n = config.nodes_per_segment
     lane_index, segment = lane_arrays["lanes/lane_index"], lane_arrays["lanes/segment"]
-    num_nodes = len(lane_index) * n
     suc = _successor_edges(lanes, lane_index, segment, n)
+    out = {"lane_graph/suc": suc[np.lexsort((suc[:, 1], suc[:, 0]))].astype(np.int32)}
+    ctrs, vecs = node_positions(lane_arrays)
+    for side in ("left", "right"):
+        out[f"lane_graph/{side}"] = _neighbour_edges(
+            lanes, lane_index, ctrs, vecs, n, side, config).astype(np.int32)
+    return out
+
+
+def dilate(suc: np.ndarray, num_nodes: int, scales: int) -> dict[str, np.ndarray]:
+    """``lane_graph/suc_{i}`` and ``pre_{i}`` for ``i < scales`` from one-hop edges ``[E, 2]``.
+
+    ``suc_{i}`` is the boolean ``2**i``-th power of the successor adjacency (repeated squaring
+    with scipy.sparse); ``pre_{i}`` its transpose. Rows are sorted by (u, v).
+    """
     adj = sp.csr_matrix((np.ones(len(suc), dtype=np.float32), (suc[:, 0], suc[:, 1])),
                         shape=(num_nodes, num_nodes))
     out: dict[str, np.ndarray] = {}
     power = adj
-    for i in range(config.lane_graph_scales):
+    for i in range(scales):
         if i:
             power = power @ power
             power.data[:] = 1.0
         coo = power.tocoo()
-        order = np.lexsort((coo.col, coo.row))
-        edges = np.stack([coo.row[order], coo.col[order]], -1).astype(np.int32)
-        out[f"lane_graph/suc_{i}"] = edges
-        out[f"lane_graph/pre_{i}"] = np.ascontiguousarray(edges[np.lexsort((edges[:, 0],
-                                                                            edges[:, 1]))][:, ::-1])
-    ctrs, vecs = node_positions(lane_arrays, config)
-    for side in ("left", "right"):
-        out[f"lane_graph/{side}"] = _neighbour_edges(
-            lanes, lane_index, ctrs, vecs, n, side, config).astype(np.int32)
+        edges = np.stack([coo.row, coo.col], -1).astype(np.int32)
+        out[f"lane_graph/suc_{i}"] = edges[np.lexsort((edges[:, 1], edges[:, 0]))]
+        out[f"lane_graph/pre_{i}"] = np.ascontiguousarray(
+            edges[np.lexsort((edges[:, 0], edges[:, 1]))][:, ::-1])
     return out

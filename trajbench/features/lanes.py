@@ -10,7 +10,8 @@ for AV1, 15 m for AV2), so parts are ``L`` to ``2L`` long, or ``l`` when ``l < L
   differences.
 * scene-centric: 10 equally spaced samples over the same interval (scene-frame positions).
 
-Output arrays (float32; ``S`` segments):
+`lane_primitives` computes the compact arrays the cache stores; `assemble_lanes` turns them into
+the reference tensors (float32; ``S`` segments):
 
 =====================  ===============  ==================================================
 key                    shape            content / frame
@@ -134,31 +135,66 @@ def segment_samples(
     return sample(num_nodes + 1), sample(num_nodes), lane_index, segment
 
 
-def build_lane_arrays(
+def lane_primitives(
     lanes: tuple[LaneSegment, ...], config: FeatureConfig, frame: SceneFrame
 ) -> dict[str, np.ndarray]:
-    """All ``lanes/*`` arrays (see the module table) in the scene frame of `frame`."""
-    n = config.nodes_per_segment
-    rot = frame.rot
-    centerlines = [to_frame(lane.centerline, frame.origin, rot) for lane in lanes]
-    ac, sc, lane_index, segment = segment_samples(centerlines, config.segment_length, n)
-    anchor = ac.mean(axis=1)  # [S, 2]
-    chord = ac[:, -1] - ac[:, 0]
-    u = chord / np.linalg.norm(chord, axis=-1, keepdims=True)
-    lane_rot = np.stack([np.stack([u[:, 0], -u[:, 1]], -1), np.stack([u[:, 1], u[:, 0]], -1)], -2)
-    local = np.einsum("spj,sji->spi", ac - anchor[:, None], lane_rot)
-    node_ctrs = (local[:, :-1] + local[:, 1:]) / 2.0
-    node_vecs = local[:, 1:] - local[:, :-1]
+    """The compact per-segment arrays the cache stores (scene frame).
 
+    ``lanes/samples [S, n + 1, 2]`` (agent-centric samples), ``lanes/points [S, n, 2]``
+    (scene-centric samples), ``lanes/attrs [S, C]`` uint8 in `ATTRIBUTES` order,
+    ``lanes/lane_index [S]`` and ``lanes/segment [S]``. `assemble_lanes` builds the tensors.
+    """
+    n = config.nodes_per_segment
+    centerlines = [to_frame(lane.centerline, frame.origin, frame.rot) for lane in lanes]
+    ac, sc, lane_index, segment = segment_samples(centerlines, config.segment_length, n)
     num_attr = len(ATTRIBUTES[config.layout])
     per_lane = np.array([lane_attributes(lane, config.layout) for lane in lanes],
-                        dtype=np.float32).reshape(len(lanes), num_attr)
-    attrs = np.broadcast_to(per_lane[lane_index][:, None], (len(lane_index), n, num_attr))
+                        dtype=np.uint8).reshape(len(lanes), num_attr)
     return {
-        "lanes/features": np.concatenate([node_ctrs, node_vecs, attrs], -1).astype(np.float32),
-        "lanes/features_sc": np.concatenate([sc, attrs], -1).astype(np.float32),
-        "lanes/ctrs": anchor.astype(np.float32),
-        "lanes/vecs": u.astype(np.float32),
+        "lanes/samples": ac.astype(np.float32),
+        "lanes/points": sc.astype(np.float32),
+        "lanes/attrs": per_lane[lane_index],
         "lanes/lane_index": lane_index,
         "lanes/segment": segment,
     }
+
+
+def assemble_lanes(
+    ac: dict[str, np.ndarray], sc: dict[str, np.ndarray], config: FeatureConfig
+) -> dict[str, np.ndarray]:
+    """Reference ``lanes/*`` tensors (module table) from `lane_primitives`.
+
+    `ac` feeds the lane-local tensor, anchors and directions; `sc` the scene-centric tensor (they
+    differ only under the reference mirror).
+    """
+    n = config.nodes_per_segment
+    samples = ac["lanes/samples"].astype(np.float64)
+    anchor = samples.mean(axis=1)  # [S, 2]
+    chord = samples[:, -1] - samples[:, 0]
+    u = chord / np.linalg.norm(chord, axis=-1, keepdims=True)
+    lane_rot = np.stack([np.stack([u[:, 0], -u[:, 1]], -1), np.stack([u[:, 1], u[:, 0]], -1)], -2)
+    local = np.einsum("spj,sji->spi", samples - anchor[:, None], lane_rot)
+    node_ctrs = (local[:, :-1] + local[:, 1:]) / 2.0
+    node_vecs = local[:, 1:] - local[:, :-1]
+
+    def per_point(attrs: np.ndarray) -> np.ndarray:
+        return np.broadcast_to(attrs[:, None].astype(np.float32), (len(attrs), n, attrs.shape[1]))
+
+    return {
+        "lanes/features": np.concatenate([node_ctrs, node_vecs, per_point(ac["lanes/attrs"])],
+                                         -1).astype(np.float32),
+        "lanes/features_sc": np.concatenate([sc["lanes/points"], per_point(sc["lanes/attrs"])],
+                                            -1).astype(np.float32),
+        "lanes/ctrs": anchor.astype(np.float32),
+        "lanes/vecs": u.astype(np.float32),
+        "lanes/lane_index": ac["lanes/lane_index"],
+        "lanes/segment": ac["lanes/segment"],
+    }
+
+
+def build_lane_arrays(
+    lanes: tuple[LaneSegment, ...], config: FeatureConfig, frame: SceneFrame
+) -> dict[str, np.ndarray]:
+    """All reference ``lanes/*`` tensors (see the module table) in the scene frame of `frame`."""
+    prims = lane_primitives(lanes, config, frame)
+    return assemble_lanes(prims, prims, config)
