@@ -9,7 +9,8 @@ Measures, in one run so that ratios are comparable:
 * preprocess throughput (scenes/s) on the real AV2 samples (val + test + fixture-variant) and on
   ``--synthetic`` generated AV2 scenes, split into load (adapter) and feature time;
 * cache bytes per scene (shard files / scenes) and the largest feature keys;
-* dataset item time (shard read + assemble, plain and mirrored) and batch collation time (``collate_scenes``, with and without the RPE) for batch sizes 16 / 64.
+* dataset item time (shard read + assemble, plain and mirrored);
+* batch collation time (``collate_scenes``, with and without the RPE) for batch sizes 16 / 64.
 """
 
 from __future__ import annotations
