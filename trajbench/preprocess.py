@@ -67,6 +67,10 @@ class PreprocessReport:
         ]
         for reason, n in self.reasons.most_common():
             lines.append(f"  {n:6d} x {reason}")
+        for failure in self.failures[:5]:
+            lines.append(f"  e.g. {failure['source']}: {failure['reason']}")
+        if self.failures:
+            lines.append(f"  (all failures: {self.cache_dir / 'index.json'})")
         return "\n".join(lines)
 
 

@@ -1,24 +1,12 @@
-"""Fixtures for dataset-adapter tests: the shared real-data folder (skip when absent)."""
+"""Fixtures for dataset-adapter tests (``shared_data`` itself comes from tests/conftest.py)."""
 
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
 import pytest
-
-DEFAULT_SHARED_DATA = Path("/work/shared/data")
-
-
-@pytest.fixture(scope="session")
-def shared_data() -> Path:
-    """The shared sample-data folder (``$TRAJBENCH_SHARED_DATA`` or ``/work/shared/data``)."""
-    root = Path(os.environ.get("TRAJBENCH_SHARED_DATA") or DEFAULT_SHARED_DATA)
-    if not root.is_dir():
-        pytest.skip(f"shared sample data not found at {root} (set TRAJBENCH_SHARED_DATA)")
-    return root
 
 
 @pytest.fixture(scope="session")
