@@ -36,7 +36,7 @@ def test_bad_av2_inputs_are_reported_and_skipped(av2_root, tmp_path):
                for f in report.failures)
     cache = FeatureCache(report.cache_dir)
     assert len(cache) == 1 and cache.meta(0)["source"].endswith("scenario_one-lane.parquet")
-    assert cache.arrays(0)["lanes/samples"].shape[0] >= 1
+    assert cache.arrays(0)["lanes/local"].shape[0] >= 1
     assert "failed: 7" in report.summary()
     index = json.loads((report.cache_dir / "index.json").read_text())
     assert index["failed"] == len(AV2_CASES)

@@ -39,7 +39,7 @@ from trajbench.features.frames import (
     rotate_vectors,
     to_agent_frames,
 )
-from trajbench.geometry import to_frame, wrap_angle
+from trajbench.geometry import rotation_matrix, to_frame, wrap_angle
 from trajbench.scene import ObjectType, Scene, TrackCategory
 
 #: SIMPL's 7-way object-type classes.
@@ -133,38 +133,58 @@ def _far_from_map(scene: Scene, order: np.ndarray, threshold: float, first: int)
 def actor_primitives(
     scene: Scene, config: FeatureConfig, frame: SceneFrame, selected: np.ndarray
 ) -> dict[str, np.ndarray]:
-    """The compact per-actor arrays the cache stores (scene frame, nearest-neighbour padded).
+    """The compact per-actor arrays the cache stores (nearest-neighbour padded).
 
-    ``agents/pos [A, T, 2]``, ``agents/valid [A, T]``, ``agents/theta [A]`` (local-frame angle),
-    ``agents/category``, ``agents/type``, ``agents/is_av`` and, for the AV2 layout when the scene
-    has them, ``agents/heading [A, T]`` and ``agents/velocity [A, T_o, 2]`` (zero padded).
-    `assemble_actors` turns them into the reference tensors.
+    ``agents/local [A, T, 2]`` (agent-local positions, so that the model inputs keep float32
+    precision), ``agents/ctrs [A, 2]`` and ``agents/theta [A]`` (local frames in the scene
+    frame), ``agents/valid [A, T]``, ``agents/category``, ``agents/type``, ``agents/is_av`` and,
+    for the AV2 layout when the scene has them, ``agents/heading [A, T]`` (agent-local) and
+    ``agents/velocity [A, T_o, 2]`` (agent-local, zero padded). `assemble_actors` turns them into
+    the reference tensors.
     """
     tracks = scene.tracks
     t_obs, t_o = config.observed_steps, config.observed_steps - 1
     valid = tracks.valid[selected]
     pos_sc = to_frame(nearest_neighbour_pad(tracks.positions[selected], valid), frame.origin,
                       frame.rot)  # [A, T, 2]
-    out: dict[str, np.ndarray] = {}
-    if config.layout == "av2" and tracks.headings is not None:
+    has_heading = config.layout == "av2" and tracks.headings is not None
+    if has_heading:
         head_sc = nearest_neighbour_pad(tracks.headings[selected], valid) - frame.theta
         thetas = head_sc[:, t_o]
-        vel = np.where(valid[:, :t_obs, None], tracks.velocities[selected, :t_obs], 0.0)
-        out["agents/heading"] = head_sc.astype(np.float32)
-        out["agents/velocity"] = (vel @ frame.rot).astype(np.float32)
     else:
         thetas = displacement_heading(pos_sc, t_o)
+    ctrs, _, rots = agent_frames(pos_sc, thetas, t_o)
+    out: dict[str, np.ndarray] = {}
+    if has_heading:
+        vel = np.where(valid[:, :t_obs, None], tracks.velocities[selected, :t_obs], 0.0)
+        out["agents/heading"] = (head_sc - thetas[:, None]).astype(np.float32)
+        out["agents/velocity"] = rotate_vectors(vel @ frame.rot, rots).astype(np.float32)
     av = av_index(scene)
     out.update({
-        "agents/pos": pos_sc.astype(np.float32),
-        "agents/valid": valid,
+        "agents/local": to_agent_frames(pos_sc, ctrs, rots).astype(np.float32),
+        "agents/ctrs": ctrs.astype(np.float32),
         "agents/theta": thetas.astype(np.float32),
+        "agents/valid": valid,
         "agents/category": tracks.categories[selected].astype(np.int8),
         "agents/type": np.array([TYPE_INDEX[tracks.object_types[i]] for i in selected],
                                 dtype=np.int8),
         "agents/is_av": selected == (av if av is not None else -1),
     })
     return out
+
+
+def _scene_frame(arrays: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Scene-frame positions ``[A, T, 2]``, headings and velocities from local primitives."""
+    theta = arrays["agents/theta"].astype(np.float64)
+    rots = rotation_matrix(theta)
+    rots_t = np.swapaxes(rots, -1, -2)
+    pos = rotate_vectors(arrays["agents/local"].astype(np.float64), rots_t)
+    pos += arrays["agents/ctrs"].astype(np.float64)[:, None]
+    if "agents/heading" not in arrays:
+        return pos, None, None
+    heading = arrays["agents/heading"].astype(np.float64) + theta[:, None]
+    velocity = rotate_vectors(arrays["agents/velocity"].astype(np.float64), rots_t)
+    return pos, heading, velocity
 
 
 def _channels(xy, heading, velocity, type_bits, flag):
@@ -182,21 +202,21 @@ def assemble_actors(
     scene-centric inputs and targets. They are the same dict except under the reference
     mirror, which leaves the scene-centric side unmirrored.
     """
-    t_obs, t_o, crop = config.observed_steps, config.observed_steps - 1, config.crop_steps
-    pos_sc = ac["agents/pos"].astype(np.float64)
+    t_obs, crop = config.observed_steps, config.crop_steps
+    pos_local = ac["agents/local"].astype(np.float64)
     valid = ac["agents/valid"]
     thetas = ac["agents/theta"].astype(np.float64)
-    ctrs, vecs, rots = agent_frames(pos_sc, thetas, t_o)
-    pos_local = to_agent_frames(pos_sc, ctrs, rots)
+    vecs = np.stack([np.cos(thetas), np.sin(thetas)], axis=-1)
     flag = valid.astype(np.float64)
     types = ac["agents/type"]
+    sc_pos, sc_head, sc_vel = _scene_frame(sc)
     out: dict[str, np.ndarray] = {
         "agents/past": pos_local[:, :t_obs],
         "agents/past_mask": valid[:, :t_obs],
         "agents/future": pos_local[:, t_obs:],
-        "agents/future_sc": sc["agents/pos"][:, t_obs:],
+        "agents/future_sc": sc_pos[:, t_obs:],
         "agents/future_mask": valid[:, t_obs:],
-        "agents/ctrs": ctrs,
+        "agents/ctrs": ac["agents/ctrs"],
         "agents/vecs": vecs,
         "agents/category": ac["agents/category"],
         "agents/type": types,
@@ -205,25 +225,21 @@ def assemble_actors(
     }
     if config.layout == "av1":
         local = np.concatenate([pos_local[:, :t_obs], flag[:, :t_obs, None]], axis=-1)
-        sc_pos = sc["agents/pos"][:, :t_obs].astype(np.float64)
-        scene_c = np.concatenate([sc_pos, flag[:, :t_obs, None]], axis=-1)
+        scene_c = np.concatenate([sc_pos[:, :t_obs], flag[:, :t_obs, None]], axis=-1)
     else:
         type_bits = np.eye(NUM_TYPES)[types][:, None] * flag[:, :t_obs, None]
         if "agents/heading" in ac:
-            head_local = ac["agents/heading"].astype(np.float64) - thetas[:, None]
-            vel_local = rotate_vectors(ac["agents/velocity"].astype(np.float64), rots)
-            head_sc = sc["agents/heading"][:, :t_obs].astype(np.float64)
-            vel_sc = sc["agents/velocity"].astype(np.float64)
+            head_local = ac["agents/heading"].astype(np.float64)
+            vel_local = ac["agents/velocity"].astype(np.float64)
             out["agents/future_heading"] = wrap_angle(head_local[:, t_obs:])
         else:  # no headings in the data (e.g. AV1 scenes in the AV2 layout): zeros
-            head_local = np.zeros(valid.shape)
-            head_sc = np.zeros((len(valid), t_obs))
-            vel_local = vel_sc = np.zeros((len(valid), t_obs, 2))
+            head_local = sc_head = np.zeros(valid.shape)
+            vel_local = sc_vel = np.zeros((len(valid), t_obs, 2))
         disp = np.zeros_like(pos_local[:, :t_obs])
         disp[:, 1:] = pos_local[:, 1:t_obs] - pos_local[:, : t_obs - 1]
         local = _channels(disp, head_local[:, :t_obs], vel_local, type_bits, flag[:, :t_obs])
-        scene_c = _channels(sc["agents/pos"][:, :t_obs].astype(np.float64), head_sc, vel_sc,
-                            type_bits, flag[:, :t_obs])
+        scene_c = _channels(sc_pos[:, :t_obs], sc_head[:, :t_obs], sc_vel, type_bits,
+                            flag[:, :t_obs])
     out["agents/history"] = np.ascontiguousarray(local[:, crop:].transpose(0, 2, 1))
     out["agents/history_sc"] = np.ascontiguousarray(scene_c[:, crop:].transpose(0, 2, 1))
     return {k: (v.astype(np.float32) if v.dtype.kind == "f" else v) for k, v in out.items()}

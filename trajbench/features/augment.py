@@ -8,7 +8,8 @@ returns two dicts, ``(agent_centric, scene_centric)``, for `trajbench.features.b
   and lane-graph left/right edges swap, AV1 turn-left/turn-right and AV2 cross-left/cross-right
   swap.
 * ``"reference"``: what the official DGFNet / SIMPL training does. The agent-centric side is
-  mirrored but keeps the turn / crossability one-hots unswapped; the scene-centric side
+  mirrored but keeps the turn / crossability one-hots unswapped (as the reference does for AV1
+turns and SIMPL for AV2 crossability); the scene-centric side
   (``agents/history_sc``, ``agents/future_sc``, ``lanes/features_sc``) stays unmirrored except
   for the swapped neighbour flags, which the reference shares between both lane tensors.
 
@@ -37,7 +38,8 @@ def _swap_columns(attrs: np.ndarray, pairs: tuple[tuple[int, int], ...]) -> np.n
 
 def _flip_geometry(arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     out = dict(arrays)
-    for key in ("agents/pos", "agents/velocity", "lanes/samples", "lanes/points"):
+    for key in ("agents/local", "agents/ctrs", "agents/velocity", "lanes/local", "lanes/ctrs",
+                "lanes/vecs", "lanes/points"):
         if key in out:
             out[key] = out[key] * np.array([1, -1], dtype=out[key].dtype)
     for key in ("agents/theta", "agents/heading"):

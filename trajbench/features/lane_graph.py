@@ -27,8 +27,11 @@ from trajbench.scene import LaneSegment
 
 
 def node_positions(lane_arrays: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    """Scene-frame node centres and unit headings ``[S * n, 2]`` from ``lanes/samples``."""
-    samples = lane_arrays["lanes/samples"].astype(np.float64)
+    """Scene-frame node centres and unit headings ``[S * n, 2]`` from the lane primitives."""
+    local = lane_arrays["lanes/local"].astype(np.float64)
+    u = lane_arrays["lanes/vecs"].astype(np.float64)
+    rot_t = np.stack([np.stack([u[:, 0], u[:, 1]], -1), np.stack([-u[:, 1], u[:, 0]], -1)], -2)
+    samples = np.einsum("spj,sji->spi", local, rot_t) + lane_arrays["lanes/ctrs"][:, None]
     ctrs = (samples[:, :-1] + samples[:, 1:]) / 2.0
     vecs = samples[:, 1:] - samples[:, :-1]
     vecs /= np.maximum(np.linalg.norm(vecs, axis=-1, keepdims=True), 1e-12)

@@ -29,7 +29,8 @@ key                    shape            content / frame
 ``lanes/segment``      ``[S]`` int32    part number ``i`` within the parent lane
 =====================  ===============  ==================================================
 
-Lanes of zero length are skipped (their direction is undefined).
+Lanes of zero length, and segments whose first and last samples coincide (a closed loop), are
+skipped: their direction is undefined (the reference would produce NaN).
 """
 
 from __future__ import annotations
@@ -135,23 +136,43 @@ def segment_samples(
     return sample(num_nodes + 1), sample(num_nodes), lane_index, segment
 
 
+#: segments whose chord (last sample - first sample) is shorter than this have no direction
+MIN_CHORD = 1e-6
+
+
 def lane_primitives(
     lanes: tuple[LaneSegment, ...], config: FeatureConfig, frame: SceneFrame
 ) -> dict[str, np.ndarray]:
-    """The compact per-segment arrays the cache stores (scene frame).
+    """The compact per-segment arrays the cache stores.
 
-    ``lanes/samples [S, n + 1, 2]`` (agent-centric samples), ``lanes/points [S, n, 2]``
-    (scene-centric samples), ``lanes/attrs [S, C]`` uint8 in `ATTRIBUTES` order,
-    ``lanes/lane_index [S]`` and ``lanes/segment [S]``. `assemble_lanes` builds the tensors.
+    Segments are cut and sampled in the city frame (as the reference measures lengths there) and
+    moved into the scene frame in float64. Stored: ``lanes/local [S, n + 1, 2]`` (agent-centric
+    samples in the lane-local frame), ``lanes/ctrs`` / ``lanes/vecs [S, 2]`` (anchor and
+    direction, scene frame), ``lanes/points [S, n, 2]`` (scene-centric samples, scene frame),
+    ``lanes/attrs [S, C]`` uint8 in `ATTRIBUTES` order, ``lanes/lane_index`` and
+    ``lanes/segment``. Segments without a direction (chord < `MIN_CHORD`) are dropped.
+    `assemble_lanes` builds the reference tensors.
     """
     n = config.nodes_per_segment
-    centerlines = [to_frame(lane.centerline, frame.origin, frame.rot) for lane in lanes]
-    ac, sc, lane_index, segment = segment_samples(centerlines, config.segment_length, n)
+    ac, sc, lane_index, segment = segment_samples([lane.centerline for lane in lanes],
+                                                  config.segment_length, n)
+    ac, sc = to_frame(ac, frame.origin, frame.rot), to_frame(sc, frame.origin, frame.rot)
+    chord = ac[:, -1] - ac[:, 0]
+    length = np.linalg.norm(chord, axis=-1)
+    keep = length >= MIN_CHORD
+    ac, sc, chord, length = ac[keep], sc[keep], chord[keep], length[keep]
+    lane_index, segment = lane_index[keep], segment[keep]
+    anchor = ac.mean(axis=1)
+    u = chord / length[:, None]
+    lane_rot = np.stack([np.stack([u[:, 0], -u[:, 1]], -1), np.stack([u[:, 1], u[:, 0]], -1)], -2)
+    local = np.einsum("spj,sji->spi", ac - anchor[:, None], lane_rot)
     num_attr = len(ATTRIBUTES[config.layout])
     per_lane = np.array([lane_attributes(lane, config.layout) for lane in lanes],
                         dtype=np.uint8).reshape(len(lanes), num_attr)
     return {
-        "lanes/samples": ac.astype(np.float32),
+        "lanes/local": local.astype(np.float32),
+        "lanes/ctrs": anchor.astype(np.float32),
+        "lanes/vecs": u.astype(np.float32),
         "lanes/points": sc.astype(np.float32),
         "lanes/attrs": per_lane[lane_index],
         "lanes/lane_index": lane_index,
@@ -168,12 +189,7 @@ def assemble_lanes(
     differ only under the reference mirror).
     """
     n = config.nodes_per_segment
-    samples = ac["lanes/samples"].astype(np.float64)
-    anchor = samples.mean(axis=1)  # [S, 2]
-    chord = samples[:, -1] - samples[:, 0]
-    u = chord / np.linalg.norm(chord, axis=-1, keepdims=True)
-    lane_rot = np.stack([np.stack([u[:, 0], -u[:, 1]], -1), np.stack([u[:, 1], u[:, 0]], -1)], -2)
-    local = np.einsum("spj,sji->spi", samples - anchor[:, None], lane_rot)
+    local = ac["lanes/local"].astype(np.float64)
     node_ctrs = (local[:, :-1] + local[:, 1:]) / 2.0
     node_vecs = local[:, 1:] - local[:, :-1]
 
@@ -185,8 +201,8 @@ def assemble_lanes(
                                          -1).astype(np.float32),
         "lanes/features_sc": np.concatenate([sc["lanes/points"], per_point(sc["lanes/attrs"])],
                                             -1).astype(np.float32),
-        "lanes/ctrs": anchor.astype(np.float32),
-        "lanes/vecs": u.astype(np.float32),
+        "lanes/ctrs": ac["lanes/ctrs"],
+        "lanes/vecs": ac["lanes/vecs"],
         "lanes/lane_index": ac["lanes/lane_index"],
         "lanes/segment": ac["lanes/segment"],
     }

@@ -1,0 +1,352 @@
+"""One synthetic scenario: candidates → collision-free set → focal / ego → visible tracks.
+
+`make_scene` turns a `RoadNetwork` into a `SynthScene` (format-neutral arrays in the city frame)
+that the AV2 and AV1 writers serialise. Steps:
+
+1. `population.populate` draws and moves all candidate objects (with a 3 s warm-up so that queues
+   and speeds have settled when the window starts);
+2. overlapping objects are removed greedily (moving road users first, then parked vehicles,
+   pedestrians and static objects), so no two kept objects ever intersect;
+3. the focal agent is picked among vehicles inside the map for the whole window: in most
+   intersection scenes one that is still before the junction at the last observed step, has
+   several branches and enters the junction during the future (its branch was drawn uniformly,
+   independently of its history), otherwise any moving vehicle; the ego ("AV") is a nearby
+   vehicle that is also inside the map for the whole window;
+4. other tracks are kept where they are inside the map and within the ego's sensor range
+   (longest contiguous run, sometimes shortened further, as by occlusion);
+5. measurement noise (temporally correlated) is added to positions, headings and velocities.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from trajbench.datasets.synthetic import motion
+from trajbench.datasets.synthetic.network import RoadNetwork
+from trajbench.datasets.synthetic.population import Candidates, populate
+
+WARMUP = 30
+DYNAMIC = ("vehicle", "pedestrian", "motorcyclist", "cyclist", "bus")
+POS_SIGMA = {
+    "vehicle": 0.03,
+    "bus": 0.04,
+    "motorcyclist": 0.03,
+    "cyclist": 0.04,
+    "pedestrian": 0.05,
+}
+HEAD_SIGMA = {
+    "vehicle": 0.005,
+    "bus": 0.004,
+    "motorcyclist": 0.01,
+    "cyclist": 0.02,
+    "pedestrian": 0.08,
+}
+
+
+@dataclass(frozen=True)
+class SceneSpec:
+    """Time grid and conventions of a format: ``num_steps`` (T) of which ``obs_steps`` are
+    observed, step ``dt`` (s) with optional Gaussian ``dt_jitter`` (s), the shortest track kept
+    (steps) and whether networks get bike lanes."""
+
+    num_steps: int
+    obs_steps: int
+    dt: float = 0.1
+    dt_jitter: float = 0.0
+    min_track_steps: int = 10
+    bikes: bool = True
+
+
+@dataclass
+class SynthScene:
+    """A finished scenario (city frame), tracks ordered by ``numbers`` with the ego last.
+
+    ``times [T]`` (s from the first step); ``positions [N, T, 2]``, ``headings [N, T]``,
+    ``velocities [N, T, 2]`` (0 where not valid); ``valid [N, T]``; ``object_types [N]``;
+    ``categories [N]`` AV2 track categories; ``numbers [N]`` numeric track ids (-1 for the ego);
+    ``focal`` / ``av`` indices; ``focal_mode`` "branch", "cruise" or "free" (see `_pick_focal`).
+    """
+
+    network: RoadNetwork
+    times: np.ndarray
+    positions: np.ndarray
+    headings: np.ndarray
+    velocities: np.ndarray
+    valid: np.ndarray
+    object_types: list[str]
+    categories: np.ndarray
+    numbers: np.ndarray
+    focal: int
+    av: int
+    focal_mode: str
+
+    def truncated(self, num_steps: int) -> SynthScene:
+        """The first `num_steps` steps; tracks without a valid step there are dropped."""
+        keep = self.valid[:, :num_steps].any(axis=1)
+        idx = np.flatnonzero(keep)
+        remap = -np.ones(len(keep), dtype=np.int64)
+        remap[idx] = np.arange(len(idx))
+        return replace(
+            self,
+            times=self.times[:num_steps],
+            positions=self.positions[idx, :num_steps],
+            headings=self.headings[idx, :num_steps],
+            velocities=self.velocities[idx, :num_steps],
+            valid=self.valid[idx, :num_steps],
+            object_types=[self.object_types[i] for i in idx],
+            categories=self.categories[idx],
+            numbers=self.numbers[idx],
+            focal=int(remap[self.focal]),
+            av=int(remap[self.av]),
+        )
+
+
+def make_scene(
+    rng: np.random.Generator, net: RoadNetwork, spec: SceneSpec, attempts: int = 4
+) -> SynthScene | None:
+    """Draw a scenario on `net`; None when no valid focal / ego pair came up in `attempts`."""
+    for _ in range(attempts):
+        scene = _attempt(rng, net, spec)
+        if scene is not None:
+            return scene
+    return None
+
+
+def _sim_times(rng: np.random.Generator, spec: SceneSpec) -> np.ndarray:
+    steps = WARMUP + spec.num_steps
+    dt = np.full(steps - 1, spec.dt)
+    if spec.dt_jitter > 0:
+        dt = dt + np.clip(rng.normal(0, spec.dt_jitter, steps - 1), -0.1 * spec.dt, 0.1 * spec.dt)
+    t = np.concatenate([[0.0], np.cumsum(dt)])
+    return t - t[WARMUP]
+
+
+def _attempt(rng: np.random.Generator, net: RoadNetwork, spec: SceneSpec) -> SynthScene | None:
+    times = _sim_times(rng, spec)
+    cand = populate(rng, net, times, WARMUP, spec.bikes)
+    cand = _subset(cand, _collision_free(rng, cand))
+    window = times[WARMUP:]
+    focal, mode = _pick_focal(rng, cand, net, spec)
+    if focal is None:
+        return None
+    av = _pick_av(rng, cand, focal, spec)
+    if av is None:
+        return None
+    valid = _visibility(rng, cand, focal, av, spec)
+    keep = valid.sum(axis=1) >= spec.min_track_steps
+    keep[[focal, av]] = True
+    idx = np.flatnonzero(keep)
+    cand, valid = _subset(cand, keep), valid[idx]
+    focal, av = int(np.searchsorted(idx, focal)), int(np.searchsorted(idx, av))
+    categories = _categories(rng, cand, valid, focal, av)
+    pos, head, vel = _measure(rng, cand, window)
+    numbers = _numbers(rng, valid, av)
+    order = np.argsort(np.where(numbers < 0, np.iinfo(np.int64).max, numbers), kind="stable")
+    inv = np.argsort(order)
+    zero = ~valid[order]
+    return SynthScene(
+        network=net,
+        times=window,
+        positions=np.where(zero[..., None], 0.0, pos[order]),
+        headings=np.where(zero, 0.0, head[order]),
+        velocities=np.where(zero[..., None], 0.0, vel[order]),
+        valid=valid[order],
+        object_types=[cand.types[i] for i in order],
+        categories=categories[order],
+        numbers=numbers[order],
+        focal=int(inv[focal]),
+        av=int(inv[av]),
+        focal_mode=mode,
+    )
+
+
+def _subset(c: Candidates, keep: np.ndarray) -> Candidates:
+    idx = np.flatnonzero(keep)
+    return Candidates(
+        positions=c.positions[idx],
+        tangent=c.tangent[idx],
+        present=c.present[idx],
+        kinds=[c.kinds[i] for i in idx],
+        types=[c.types[i] for i in idx],
+        length=c.length[idx],
+        width=c.width[idx],
+        s=c.s[idx],
+        junction_s=c.junction_s[idx],
+        options=c.options[idx],
+    )
+
+
+def _circles(c: Candidates, i: int, ts: np.ndarray) -> tuple[np.ndarray, float]:
+    """Centres ``[K, len(ts), 2]`` and radius of the circles covering object `i`'s footprint."""
+    length, width = float(c.length[i]), float(c.width[i])
+    k = max(1, int(np.ceil(length / width)))
+    offs = np.linspace(-(length - width) / 2, (length - width) / 2, k)
+    h = c.tangent[i, ts]
+    d = np.stack([np.cos(h), np.sin(h)], axis=-1)
+    return c.positions[i, ts][None] + offs[:, None, None] * d[None], 0.5 * width
+
+
+def _collision_free(rng: np.random.Generator, c: Candidates) -> np.ndarray:
+    """Bool ``[M]``: a greedy maximal set of objects whose footprints never overlap."""
+    m = len(c.types)
+    pos, pres = c.positions, c.present
+    reach = 0.5 * (c.length[:, None] + c.length[None, :]) + 0.3
+    collide = np.zeros((m, m), dtype=bool)
+    for a in range(m - 1):
+        d = np.hypot(*(pos[a + 1 :] - pos[a][None]).transpose(2, 0, 1))
+        close = (d < reach[a, a + 1 :, None]) & pres[a][None] & pres[a + 1 :]
+        for j in np.flatnonzero(close.any(axis=1)):
+            b = a + 1 + j
+            ts = np.flatnonzero(close[j])
+            ca, ra = _circles(c, a, ts)
+            cb, rb = _circles(c, b, ts)
+            dist = np.hypot(*(ca[:, None] - cb[None]).transpose(3, 0, 1, 2))
+            if (dist < ra + rb - 0.1).any():
+                collide[a, b] = collide[b, a] = True
+    rank = {"road": 0, "parked": 1, "ped": 2, "static": 3}
+    order = np.lexsort((rng.random(m), [rank[k] for k in c.kinds]))
+    keep = np.zeros(m, dtype=bool)
+    for i in order:
+        if not (collide[i] & keep).any():
+            keep[i] = True
+    return keep
+
+
+def _speeds(c: Candidates, window: np.ndarray) -> np.ndarray:
+    """Mean speed ``[M]`` (m/s) over the window."""
+    step = np.hypot(*np.diff(c.positions, axis=1).transpose(2, 0, 1))
+    return (
+        step.sum(axis=1) / max(window[-1] - window[0], 1e-6)
+        if step.size
+        else np.zeros(len(c.types))
+    )
+
+
+def _pick_focal(
+    rng: np.random.Generator, c: Candidates, net: RoadNetwork, spec: SceneSpec
+) -> tuple[int | None, str]:
+    """Focal index and mode: "branch" (junction ahead after the observed window, several
+    branches), "cruise" (moving with no junction in the window) or "free" (any vehicle)."""
+    types = np.array(c.types)
+    road = np.array([k == "road" for k in c.kinds])
+    full = c.present.all(axis=1) & road
+    vehicle = full & (types == "vehicle")
+    moving = _speeds(c, np.arange(spec.num_steps) * spec.dt) > 1.0
+    t_obs = spec.obs_steps - 1
+    v_obs = np.hypot(*(c.positions[:, t_obs] - c.positions[:, t_obs - 1]).T) / spec.dt
+    s = np.nan_to_num(c.s, nan=-np.inf)
+    # far enough from the junction that slowing down for a turn has not begun in the history
+    ahead = c.junction_s > s[:, t_obs] + 1.0 + 2.0 * v_obs
+    branching = vehicle & (c.options >= 2) & ahead & (s[:, -1] > c.junction_s + 3.0)
+    cruising = vehicle & (v_obs > 3.0) & (np.isinf(c.junction_s) | (s[:, 0] > c.junction_s + 40.0))
+    junction = net.kind in ("crossroads", "tjunction")
+    u = rng.random()
+    pools: list[tuple[np.ndarray, str]] = []
+    if junction and u < 0.45:
+        pools.append((branching, "branch"))
+    elif u < (0.75 if junction else 0.6):
+        pools.append((cruising, "cruise"))
+    if rng.random() < 0.05:
+        pools.append((full & moving & (types != "vehicle"), "free"))
+    pools += [
+        (vehicle & moving & (v_obs > 1.0), "free"),
+        (vehicle & moving, "free"),
+        (vehicle, "free"),
+    ]
+    for pool, mode in pools:
+        idx = np.flatnonzero(pool)
+        if len(idx):
+            return int(idx[int(rng.integers(len(idx)))]), mode
+    return None, "none"
+
+
+def _pick_av(rng: np.random.Generator, c: Candidates, focal: int, spec: SceneSpec) -> int | None:
+    types = np.array(c.types)
+    road = np.array([k == "road" for k in c.kinds])
+    pool = np.flatnonzero(c.present.all(axis=1) & road & (types == "vehicle"))
+    pool = pool[pool != focal]
+    if not len(pool):
+        return None
+    t = spec.obs_steps - 1
+    d = np.hypot(*(c.positions[pool, t] - c.positions[focal, t]).T)
+    near = pool[np.argsort(d)][:3]
+    near = near[np.hypot(*(c.positions[near, t] - c.positions[focal, t]).T) < 70.0]
+    return int(near[int(rng.integers(len(near)))]) if len(near) else None
+
+
+def _visibility(
+    rng: np.random.Generator, c: Candidates, focal: int, av: int, spec: SceneSpec
+) -> np.ndarray:
+    """Valid ``[M, T]``: one contiguous run per track inside the map and the ego's range."""
+    radius = float(rng.uniform(60.0, 110.0))
+    d = np.hypot(*(c.positions - c.positions[av][None]).transpose(2, 0, 1))
+    vis = c.present & (d <= radius)
+    m, t = vis.shape
+    valid = np.zeros_like(vis)
+    lo_len = spec.min_track_steps
+    for i in range(m):
+        if i in (focal, av):
+            valid[i] = True
+            continue
+        edges = np.diff(np.concatenate([[0], vis[i].astype(np.int8), [0]]))
+        starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+        if not len(starts):
+            continue
+        j = int(np.argmax(ends - starts))
+        a, b = int(starts[j]), int(ends[j])
+        if b - a > lo_len + 5 and rng.random() < 0.15:  # occlusion: keep a random sub-window
+            n = int(rng.integers(lo_len, b - a))
+            a = a + int(rng.integers(0, b - a - n + 1))
+            b = a + n
+        valid[i, a:b] = True
+    return valid
+
+
+def _categories(
+    rng: np.random.Generator, c: Candidates, valid: np.ndarray, focal: int, av: int
+) -> np.ndarray:
+    full = valid.all(axis=1)
+    cat = np.where(full, 1, 0).astype(np.int64)
+    dyn = np.array([t in DYNAMIC for t in c.types]) & full
+    dyn[[focal, av]] = False
+    pool = np.flatnonzero(dyn)
+    k = min(len(pool), int(rng.choice(6, p=[0.25, 0.25, 0.2, 0.15, 0.1, 0.05])))
+    if k:
+        moving = np.array([kind == "road" or kind == "ped" for kind in c.kinds])[pool]
+        w = np.where(moving, 3.0, 1.0)
+        cat[rng.choice(pool, size=k, replace=False, p=w / w.sum())] = 2
+    cat[focal], cat[av] = 3, 1
+    return cat
+
+
+def _measure(
+    rng: np.random.Generator, c: Candidates, window: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Noisy positions ``[M, T, 2]``, headings ``[M, T]`` and velocities ``[M, T, 2]``."""
+    static = np.array([k in ("parked", "static") for k in c.kinds])
+    pos_sig = np.array(
+        [0.015 if st else POS_SIGMA.get(t, 0.03) for st, t in zip(static, c.types, strict=True)]
+    )
+    head_sig = np.array(
+        [0.005 if st else HEAD_SIGMA.get(t, 0.02) for st, t in zip(static, c.types, strict=True)]
+    )
+    vel, head = motion.kinematics(c.positions, window, c.tangent)
+    m, t = len(c.types), len(window)
+    pos = c.positions + motion.smooth_noise(rng, (m, t, 2), pos_sig, 7)
+    head = head + motion.smooth_noise(rng, (m, t), head_sig, 9)
+    vel = vel + motion.smooth_noise(rng, (m, t, 2), np.where(static, 0.02, 0.12), 9)
+    return pos, np.angle(np.exp(1j * head)), vel
+
+
+def _numbers(rng: np.random.Generator, valid: np.ndarray, av: int) -> np.ndarray:
+    """Numeric track ids in order of first appearance (same digit count); -1 for the ego."""
+    m = len(valid)
+    first = np.argmax(valid, axis=1)
+    order = np.lexsort((rng.random(m), first))
+    order = order[order != av]
+    base = int(rng.integers(10000, 99000 - 25 * m))
+    numbers = np.full(m, -1, dtype=np.int64)
+    numbers[order] = base + np.cumsum(rng.integers(1, 25, len(order)))
+    return numbers
