@@ -29,6 +29,7 @@ from trajbench.scene import (
     Tracks,
 )
 
+from . import av1_map
 from .av1_map import load_city_map
 
 COLUMNS = ("TIMESTAMP", "TRACK_ID", "OBJECT_TYPE", "X", "Y", "CITY_NAME")
@@ -69,6 +70,9 @@ class Av1Adapter(DatasetAdapter):
         self.map_radius = float(map_radius)
         if not (math.isfinite(self.map_radius) and self.map_radius > 0):
             raise ValueError(f"map_radius must be a positive number, got {map_radius!r}")
+
+    def fingerprint_modules(self) -> tuple:
+        return (av1_map,)
 
     def fingerprint(self) -> str:
         maps = "no-map" if self.map_dir is None else f"map={self.map_dir.resolve()}"

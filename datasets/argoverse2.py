@@ -12,6 +12,7 @@ ignored, as av2 does. Lanes keep the map file's order.
 
 from __future__ import annotations
 
+import importlib.metadata
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -56,6 +57,9 @@ class Av2Adapter(DatasetAdapter):
     name = "av2"
     observed_steps = OBSERVED_STEPS
     future_steps = FUTURE_STEPS
+
+    def fingerprint(self) -> str:
+        return f"{super().fingerprint()}:av2={importlib.metadata.version('av2')}"
 
     def scenario_files(self, root: Path, split: str) -> list[Path]:
         folder = Path(root) / split

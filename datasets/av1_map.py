@@ -25,6 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
+from trajbench.adapter import DatasetConfigError
+
 from trajbench.scene import DrivableRaster, LaneSegment, LaneType, TurnDirection
 
 #: the official city ids used in the map file names
@@ -35,7 +37,7 @@ HALF_LANE_WIDTH = 1.9
 _CACHE: dict[tuple[Path, str], Av1CityMap] = {}
 
 
-class MapError(ValueError):
+class MapError(DatasetConfigError, ValueError):
     """An AV1 map file that is missing or cannot be parsed; names the file and the reason."""
 
     def __init__(self, path: object, reason: str) -> None:

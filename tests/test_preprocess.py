@@ -18,6 +18,7 @@ from trajbench.batch import SceneDataset
 from trajbench.cache import FeatureCache
 from trajbench.datasets.argoverse1 import Av1Adapter
 from trajbench.datasets.argoverse2 import Av2Adapter
+from trajbench.datasets.av1_map import MapError
 from trajbench.features.builder import build_primitives
 from trajbench.preprocess import preprocess
 
@@ -121,3 +122,33 @@ def test_parallel_equals_serial(av2_root, tmp_path):
     for i in range(19):
         xa, xb = a.arrays(i), b.arrays(i)
         assert all(np.array_equal(xa[k], xb[k]) for k in xa)
+
+
+def test_a_limited_run_never_clobbers_the_full_cache(av2_root, tmp_path):
+    full = preprocess(Av2Adapter(), av2_root, "val", tmp_path, shard_size=4, progress=False)
+    small = preprocess(Av2Adapter(), av2_root, "val", tmp_path, shard_size=4, limit=3,
+                       progress=False)
+    assert small.cache_dir != full.cache_dir
+    assert len(FeatureCache(full.cache_dir)) == 19 and len(FeatureCache(small.cache_dir)) == 3
+
+
+def test_a_stale_index_is_detected(av2_root, tmp_path):
+    report = preprocess(Av2Adapter(), av2_root, "val", tmp_path, shard_size=4, progress=False)
+    index_file = report.cache_dir / "index.json"
+    index = json.loads(index_file.read_text())
+    index["shards"][0]["scenes"] = 3
+    index_file.write_text(json.dumps(index))
+    with pytest.raises(ValueError, match="stale"):
+        FeatureCache(report.cache_dir).arrays(0)
+
+
+def test_a_broken_setup_stops_the_run_and_is_retried(shared_data, tmp_path):
+    empty_maps = tmp_path / "maps"
+    empty_maps.mkdir()
+    adapter = Av1Adapter(map_dir=empty_maps)
+    with pytest.raises(MapError):
+        preprocess(adapter, shared_data / "av1", "forecasting_sample", tmp_path / "cache",
+                   progress=False)
+    cache_dir = next((tmp_path / "cache").iterdir())
+    assert not list(cache_dir.glob("shards/*.safetensors"))  # nothing recorded as "failed"
+    assert not (cache_dir / "index.json").exists()

@@ -8,9 +8,18 @@ any bad input; callers such as ``trajbench preprocess`` count and skip those.
 from __future__ import annotations
 
 import abc
+import hashlib
+import inspect
 from pathlib import Path
 
 from trajbench.scene import Scene
+
+
+class DatasetConfigError(Exception):
+    """A problem with the dataset set-up (e.g. a missing or broken map), not with one scene.
+
+    ``preprocess`` stops on it instead of skipping every scene it affects.
+    """
 
 
 class DatasetAdapter(abc.ABC):
@@ -35,8 +44,22 @@ class DatasetAdapter(abc.ABC):
         return self.name
 
     def fingerprint(self) -> str:
-        """A string that changes whenever this adapter's output for the same file would change."""
-        return f"{type(self).__module__}.{type(self).__qualname__}"
+        """A string that changes whenever this adapter's output for the same file would change.
+
+        Default: the class path and a hash of the source files of the adapter's class hierarchy
+        (and of the modules listed in `fingerprint_modules`).
+        """
+        h = hashlib.sha256()
+        sources = {inspect.getsourcefile(c) for c in type(self).__mro__ if c.__module__ not in (
+            "builtins", "abc")}
+        sources.update(inspect.getsourcefile(m) for m in self.fingerprint_modules())
+        for path in sorted(p for p in sources if p):
+            h.update(Path(path).read_bytes())
+        return f"{type(self).__module__}.{type(self).__qualname__}@{h.hexdigest()[:12]}"
+
+    def fingerprint_modules(self) -> tuple:
+        """Extra modules whose source shapes this adapter's output (for `fingerprint`)."""
+        return ()
 
     def load_split(self, root: Path, split: str):
         """Yield `Scene`s of a split in file order (errors propagate; see ``preprocess``)."""

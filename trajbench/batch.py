@@ -13,8 +13,9 @@ edge count of each lane-graph relation):
 * ``lane_graph/<rel>``: ``[B, E, 2]`` node-index pairs (per scene, node = segment * 10 + k) and
   ``lane_graph/<rel>_mask`` ``[B, E]``.
 * ``scene/origin`` ``[B, 2]``, ``scene/rot`` ``[B, 2, 2]`` (float64), ``scene/mirrored`` ``[B]``.
-* ``rpe`` ``[B, 5, A + L, A + L]`` over tokens [agents 0..A-1, lanes 0..L-1] (padded tokens give
-  zero rows/columns in the angle channels; use the masks), when ``with_rpe``.
+* ``rpe`` ``[B, 5, A + L, A + L]`` over tokens [agents 0..A-1, lanes 0..L-1], when
+  ``with_rpe``. Padded tokens have zero centre and heading, so their rows and columns hold
+  meaningless values (not zeros): mask them with ``agents/mask`` and ``lanes/mask``.
 * non-tensor ``meta``: the list of the scenes' metadata dicts.
 """
 
@@ -45,6 +46,10 @@ class SceneDataset(Dataset):
         mirror_mode: None (no augmentation), "fixed" or "reference".
         mirror_prob: probability that a sample is mirrored (the reference's 0.3).
         seed: augmentation seed; the draw for (seed, epoch, index) is deterministic.
+
+    Call `set_epoch` before iterating each epoch; worker processes copy the dataset when an
+    iterator starts, so `make_loader` refuses ``persistent_workers`` with augmentation (the
+    workers would keep the first epoch's draws forever).
     """
 
     def __init__(self, cache: FeatureCache | str, mirror_mode: MirrorMode | None = None,
@@ -133,6 +138,8 @@ def make_loader(dataset: SceneDataset, batch_size: int, shuffle: bool = False,
                 num_workers: int = 0, with_rpe: bool = True, seed: int = 0,
                 **kwargs: Any) -> DataLoader:
     """A `DataLoader` over `dataset` that yields padded `TensorDict` batches."""
+    if kwargs.get("persistent_workers") and dataset.mirror_mode is not None:
+        raise ValueError("persistent_workers would freeze the augmentation epoch; leave it off")
     generator = torch.Generator().manual_seed(seed)
     return DataLoader(dataset, batch_size=batch_size, shuffle=shuffle, num_workers=num_workers,
                       collate_fn=functools.partial(collate_scenes, with_rpe=with_rpe),

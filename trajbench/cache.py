@@ -2,14 +2,15 @@
 
 Layout of one cache::
 
-    OUT/<dataset>-<split>-<version>/
+    OUT/<dataset>-<split>-<version>-<inputs>/
         config.json                 what produced it (adapter, root, split, feature config, code)
         shards/shard-00000.safetensors
         index.json                  written last: shards, scene count, failures
 
-``version`` hashes the adapter's fingerprint, the feature config and the source code of the
-modules that shape the features, so a change to any of them starts a new cache rather than
-mixing old and new scenes. A shard holds up to ``shard_size`` consecutive scenario files: for
+``version`` hashes the adapter's fingerprint (its source and, for AV2, the av2 version), the
+feature config and the source code of the modules that shape the features, so a change to any
+of them starts a new cache rather than mixing old and new scenes; ``inputs`` hashes the list of
+scenario files and the shard size. A shard holds up to ``shard_size`` consecutive scenario files: for
 every feature key ``k`` the scenes' arrays concatenated along axis 0 (``a/k``) and their lengths
 (``n/k``); its JSON metadata lists the input files, the scenes' string metadata and the files
 that failed with the reason. Shards are written to a temporary name and renamed, so a killed run
@@ -21,6 +22,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -56,18 +58,53 @@ def code_version() -> str:
 
 
 def cache_version(adapter_fingerprint: str, config: FeatureConfig) -> str:
+    """Hash of what shapes the cached bytes: adapter, feature config and feature code."""
     blob = json.dumps([adapter_fingerprint, config.digest(), code_version()]).encode()
     return hashlib.sha256(blob).hexdigest()[:12]
+
+
+def inputs_digest(files: list[str], shard_size: int) -> str:
+    """Hash of the input file list and the sharding (a ``--limit`` run gets its own cache)."""
+    return hashlib.sha256(json.dumps([files, shard_size]).encode()).hexdigest()[:8]
 
 
 def shard_path(cache_dir: Path, index: int) -> Path:
     return Path(cache_dir) / "shards" / f"shard-{index:05d}.safetensors"
 
 
-def atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(text)
+def temp_path(path: Path) -> Path:
+    """The temporary name a writer in this process uses for `path` (``.NAME.tmp-PID``)."""
+    return path.with_name(f".{path.name}.tmp-{os.getpid()}")
+
+
+def _durable_replace(tmp: Path, path: Path) -> None:
+    """fsync `tmp`, rename it to `path`, fsync the folder: a crash leaves old or new, never half."""
+    with open(tmp, "rb") as f:
+        os.fsync(f.fileno())
     os.replace(tmp, path)
+    fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def remove_stale_temp_files(folder: Path) -> None:
+    """Delete temp files left by writers that are no longer running."""
+    for tmp in Path(folder).glob(".*.tmp-*"):
+        try:
+            pid = int(tmp.name.rsplit("-", 1)[1])
+            os.kill(pid, 0)  # raises if no such process
+        except (ValueError, ProcessLookupError):
+            tmp.unlink(missing_ok=True)
+        except PermissionError:  # alive, owned by someone else
+            pass
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    tmp = temp_path(path)
+    tmp.write_text(text)
+    _durable_replace(tmp, path)
 
 
 def write_shard(
@@ -92,9 +129,9 @@ def write_shard(
         "failures": json.dumps(failures),
     }
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp = temp_path(path)
     save_file(tensors, str(tmp), metadata=metadata)
-    os.replace(tmp, path)
+    _durable_replace(tmp, path)
 
 
 _DTYPES = {"F64": np.float64, "F32": np.float32, "F16": np.float16, "I64": np.int64,
@@ -172,6 +209,10 @@ class FeatureCache:
         self.index = json.loads(index_file.read_text())
         self.config = json.loads((self.path / "config.json").read_text())
         self.feature_config = FeatureConfig(**self.config["feature_config"])
+        if self.config.get("code_version") != code_version():
+            warnings.warn(f"{self.path}: built by other feature code "
+                          f"({self.config.get('code_version')} != {code_version()}); re-run "
+                          "`trajbench preprocess` to rebuild it", stacklevel=2)
         self._shards = [s for s in self.index["shards"] if s["scenes"] > 0]
         counts = np.array([s["scenes"] for s in self._shards], dtype=np.int64)
         self._starts = np.concatenate([[0], np.cumsum(counts)])
@@ -182,7 +223,12 @@ class FeatureCache:
 
     def _reader(self, shard: int) -> ShardReader:
         if shard not in self._readers:
-            self._readers[shard] = ShardReader(self.path / self._shards[shard]["file"])
+            info = self._shards[shard]
+            reader = ShardReader(self.path / info["file"])
+            if len(reader) != info["scenes"]:
+                raise ValueError(f"{reader.path}: holds {len(reader)} scenes, index.json says "
+                                 f"{info['scenes']}; the cache is stale (re-run preprocess)")
+            self._readers[shard] = reader
         return self._readers[shard]
 
     def locate(self, i: int) -> tuple[int, int]:

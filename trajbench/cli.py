@@ -8,6 +8,7 @@ import sys
 import time
 from pathlib import Path
 
+from trajbench.adapter import DatasetConfigError
 from trajbench.registry import DATASETS, PREDICTORS
 
 EPILOG = """\
@@ -199,7 +200,7 @@ def cmd_quickstart(args: argparse.Namespace) -> int:
              workers=args.workers, progress=True)
     print(f"[2/3] preprocessing into {out / 'cache'}")
     report = preprocess(DATASETS.get("synthetic").build(), out / "data", "train", out / "cache",
-                        workers=args.workers, shard_size=64, dataset_name="synthetic")
+                        workers=args.workers, shard_size=16, dataset_name="synthetic")
     print(report.summary())
     print("[3/3] one padded batch from the cache:")
     ds = SceneDataset(report.cache_dir)
@@ -284,7 +285,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (FileNotFoundError, KeyError, ValueError) as exc:
+    except (OSError, KeyError, ValueError, DatasetConfigError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
 

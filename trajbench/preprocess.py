@@ -3,7 +3,9 @@
 Scenario files are sorted and cut into shards of ``shard_size``; each worker process loads,
 featurises and writes whole shards (`trajbench.cache.write_shard`, atomic). A scenario that fails
 (`SceneError` from the adapter or the feature builder, or any unexpected exception) is recorded in
-its shard with the file and the reason and skipped; the run continues. Re-running with the same
+its shard with the file and the reason and skipped; the run continues. A broken set-up
+(`DatasetConfigError` such as a missing AV1 map, `OSError`, `MemoryError`) stops the run
+without writing the shard, so that the resumed run retries it. Re-running with the same
 arguments skips every shard already written, so a run killed at any point (even ``kill -9``)
 resumes where it stopped. ``index.json`` is written last and marks the cache complete.
 """
@@ -24,12 +26,14 @@ from typing import Any
 from tqdm.auto import tqdm
 
 import trajbench
-from trajbench.adapter import DatasetAdapter
+from trajbench.adapter import DatasetAdapter, DatasetConfigError
 from trajbench.cache import (
     atomic_write_text,
     cache_version,
     code_version,
+    inputs_digest,
     read_shard_metadata,
+    remove_stale_temp_files,
     shard_path,
     write_shard,
 )
@@ -86,6 +90,8 @@ def _process_shard(
         except SceneError as exc:
             failures.append({"source": exc.source, "reason": exc.reason})
             continue
+        except (DatasetConfigError, OSError, MemoryError):
+            raise  # the set-up, not the scene, is broken: stop, write nothing, retry on resume
         except Exception as exc:  # one bad scenario must never kill a run of thousands
             failures.append({"source": file, "reason": f"unexpected {type(exc).__name__}: {exc}"})
             continue
@@ -124,10 +130,11 @@ def preprocess(
     if limit is not None:
         files = files[:limit]
     version = cache_version(adapter.fingerprint(), config)
-    cache_dir = Path(out) / f"{name}-{split}-{version}"
+    cache_dir = Path(out) / f"{name}-{split}-{version}-{inputs_digest(files, shard_size)}"
     (cache_dir / "shards").mkdir(parents=True, exist_ok=True)
-    for stale in (cache_dir / "shards").glob(".*.tmp-*"):
-        stale.unlink(missing_ok=True)  # left by a killed run
+    (cache_dir / "index.json").unlink(missing_ok=True)  # complete again only when we finish
+    remove_stale_temp_files(cache_dir / "shards")
+    remove_stale_temp_files(cache_dir)
     atomic_write_text(cache_dir / "config.json", json.dumps({
         "dataset": name, "adapter": adapter.fingerprint(), "root": str(root), "split": split,
         "feature_config": config.to_dict(), "code_version": code_version(),
@@ -156,12 +163,18 @@ def preprocess(
             bar.set_postfix(failed=len(fails))
     else:
         ctx = multiprocessing.get_context("fork" if os.name == "posix" else "spawn")
-        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx)
+        try:
             futures = {pool.submit(_process_shard, adapter, chunks[i], split, config,
                                    str(shard_path(cache_dir, i))): i for i in todo}
             for fut in as_completed(futures):
                 fut.result()
                 bar.update(len(chunks[futures[fut]]))
+        except BaseException:
+            pool.shutdown(wait=False, cancel_futures=True)
+            bar.close()
+            raise
+        pool.shutdown()
     bar.close()
     return _finish(cache_dir, chunks, resumed, len(todo), time.perf_counter() - t0)
 

@@ -159,3 +159,72 @@ def test_av2_actor_tensors_hand_computed():
     # future heading of the focal is 0 in its own frame; targets along +x at 0.5 m per step
     assert np.allclose(arrays["agents/future_heading"][0], 0.0, atol=1e-6)
     assert np.allclose(arrays["agents/future"][0, :, 0], np.arange(1, 61) * 0.5, atol=1e-4)
+
+
+def test_av1_others_are_ordered_by_track_id_and_radius_is_inclusive():
+    t = 50
+    agent = straight(t, start=(0.0, 0.0), velocity=(1.0, 0.0))
+    at_19 = agent[19]
+    # exactly 80 m away at t = 19 (kept), and 80.01 m away (dropped)
+    edge = np.tile(at_19 + [0.0, 80.0], (t, 1))
+    beyond = np.tile(at_19 + [0.0, -80.01], (t, 1))
+    near = np.tile(at_19 + [5.0, 5.0], (t, 1))
+    scene = make_scene([agent, np.tile(at_19, (t, 1)), near, edge, beyond], dataset="av1",
+                       observed=20, future=30, ids=["a", "b", "zz", "mm", "kk"],
+                       roles=("AGENT", "AV", "OTHERS", "OTHERS", "OTHERS"))
+    kept = [scene.tracks.ids[i] for i in select_actors(scene, FeatureConfig.av1())]
+    assert kept == ["a", "b", "mm", "zz"]
+
+
+def test_far_rule_uses_the_first_fifty_states():
+    t = 110
+    # the rule measures distances to centerline points, so use 1 m spacing
+    points = np.stack([np.linspace(0.0, 100.0, 101), np.zeros(101)], -1)
+    lanes = (LaneSegment(id=1, centerline=points),)
+    focal = straight(t, start=(0.0, 0.0), velocity=(5.0, 0.0))
+    head, vel = [np.zeros(t)] * 3, [np.tile([5.0, 0.0], (t, 1))] + [np.zeros((t, 2))] * 2
+    # far (y = 30) for its first 50 states, then near: dropped
+    late_near = np.where(np.arange(t)[:, None] < 50, [[50.0, 30.0]], [[50.0, 1.0]])
+    # starts 10 steps late (back of the window), near for 45 states, then far: kept
+    early_near = np.where(np.arange(t)[:, None] < 55, [[50.0, 1.0]], [[50.0, 30.0]])
+    valid = [np.ones(t, bool), np.ones(t, bool), np.arange(t) >= 10]
+    scene = make_scene([focal, late_near, early_near], headings=head, velocities=vel,
+                       valid=valid, lanes=lanes, ids=["f", "late", "early"],
+                       categories=[TrackCategory.FOCAL, TrackCategory.FRAGMENT,
+                                   TrackCategory.UNSCORED])
+    assert [scene.tracks.ids[i] for i in select_actors(scene, FeatureConfig.av2())] == [
+        "f", "early"]
+
+
+def test_av2_crop_padding_and_type_bits_on_a_gappy_accelerating_track():
+    t = 110
+    steps = np.arange(t)
+    focal = np.stack([0.05 * steps**2, np.zeros(t)], -1)  # x = a t^2 / 2 with dt = 1 step
+    speed = 0.1 * steps
+    valid = np.ones(t, bool)
+    valid[[3, 4, 20]] = False  # gaps in the observed window
+    other = np.stack([10.0 + 0.5 * steps, np.full(t, 2.0)], -1)
+    scene = make_scene(
+        [focal, other], valid=[np.ones(t, bool), valid],
+        headings=[np.zeros(t), np.zeros(t)],
+        velocities=[np.stack([speed, np.zeros(t)], -1), np.tile([5.0, 0.0], (t, 1))],
+        categories=[TrackCategory.FOCAL, TrackCategory.UNSCORED],
+        types=[ObjectType.VEHICLE, ObjectType.BUS])
+    cfg = FeatureConfig.av2()
+    frame = scene_frame(scene, cfg)
+    arrays = build_actor_arrays(scene, cfg, frame, select_actors(scene, cfg))
+    hist = arrays["agents/history"]
+    # the crop drops steps 0 and 1: channel 0 at history index k is x[k + 2] - x[k + 1]
+    k = np.arange(48)
+    assert np.allclose(hist[0, 0], 0.05 * ((k + 2) ** 2 - (k + 1) ** 2), atol=1e-4)
+    assert np.allclose(hist[0, 4], 0.1 * (k + 2), atol=1e-5)  # velocity, same crop
+    # the gappy track: flag 0, velocity 0 and type bits 0 at steps 3, 4 and 20
+    for step in (3, 4, 20):
+        col = step - 2
+        assert hist[1, 13, col] == 0.0
+        assert hist[1, 4, col] == 0.0 and hist[1, 5, col] == 0.0
+        assert not hist[1, 6:13, col].any()
+    assert hist[1, 10, 0] == 1.0  # bus bit where observed
+    # positions are held over the gap: displacement 0 inside it
+    assert hist[1, 0, 3 - 2] == pytest.approx(0.0, abs=1e-6)  # step 3 holds step 2's value
+    assert hist[1, 0, 5 - 2] == pytest.approx(1.5, abs=1e-5)  # step 5 jumps 3 steps ahead

@@ -87,12 +87,17 @@ def test_reference_mirror_leaves_scene_centric_inputs_unmirrored(layout):
     assert np.array_equal(ref["lanes/features_sc"][..., :2], plain["lanes/features_sc"][..., :2])
     assert not np.allclose(ref["lanes/features_sc"][..., :2],
                            flipped["lanes/features_sc"][..., :2])
-    if layout == "av1":  # the turn one-hot is not swapped (channels 4, 5 of lanes/features)
-        assert np.array_equal(ref["lanes/features"][..., 4:6], plain["lanes/features"][..., 4:6])
-        assert not np.array_equal(ref["lanes/features"][..., 4:6],
-                                  flipped["lanes/features"][..., 4:6])
-    # neighbour flags do swap in both modes
+    # turn (AV1, channels 4-5) / crossability (AV2, channels 8-13) one-hots are not swapped
+    sided = slice(4, 6) if layout == "av1" else slice(8, 14)
+    assert np.array_equal(ref["lanes/features"][..., sided], plain["lanes/features"][..., sided])
+    assert not np.array_equal(ref["lanes/features"][..., sided],
+                              flipped["lanes/features"][..., sided])
+    # neighbour flags do swap in both modes, in the lane-local and the scene-centric tensors
     assert np.array_equal(ref["lanes/features"][..., -2:], flipped["lanes/features"][..., -2:])
+    assert np.array_equal(ref["lanes/features_sc"][..., -2:],
+                          flipped["lanes/features_sc"][..., -2:])
+    assert not np.array_equal(ref["lanes/features_sc"][..., -2:],
+                              plain["lanes/features_sc"][..., -2:])
 
 
 @pytest.mark.parametrize("mode", ["fixed", "reference"])

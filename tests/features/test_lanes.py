@@ -102,3 +102,30 @@ def test_no_lanes_gives_empty_arrays():
     assert out["lanes/features"].shape == (0, 10, 10)
     assert out["lanes/features_sc"].shape == (0, 10, 8)
     assert out["lanes/ctrs"].shape == (0, 2)
+
+
+def test_anchor_is_the_mean_of_11_samples_and_direction_the_chord():
+    # one 8 m part along an L: 11 samples at 0.8 m spacing, 5 along +x then 5 along +y
+    lane = LaneSegment(id=1, centerline=np.array([[0.0, 0.0], [4.0, 0.0], [4.0, 4.0]]))
+    out = build_lane_arrays((lane,), FeatureConfig.av1(), IDENTITY)
+    s = np.linspace(0.0, 8.0, 11)
+    samples = np.where(s[:, None] <= 4.0, np.stack([s, 0 * s], -1),
+                       np.stack([np.full(11, 4.0), s - 4.0], -1))
+    anchor = samples.mean(axis=0)
+    u = (samples[-1] - samples[0]) / np.linalg.norm(samples[-1] - samples[0])
+    assert np.allclose(out["lanes/ctrs"][0], anchor, atol=1e-6)
+    assert np.allclose(out["lanes/vecs"][0], u, atol=1e-6)
+    rot = np.array([[u[0], -u[1]], [u[1], u[0]]])
+    local = (samples - anchor) @ rot
+    assert np.allclose(out["lanes/features"][0, :, 0:2], (local[:-1] + local[1:]) / 2, atol=1e-5)
+    assert np.allclose(out["lanes/features"][0, :, 2:4], np.diff(local, axis=0), atol=1e-5)
+
+
+def test_closed_and_microscopic_lanes_give_no_nan():
+    loop = LaneSegment(id=1, centerline=np.array([[0.0, 0.0], [3.0, 0.0], [3.0, 3.0],
+                                                  [0.0, 0.0]]))
+    tiny = LaneSegment(id=2, centerline=np.array([[150.0, 150.0], [150.000002, 150.0]]))
+    good = LaneSegment(id=3, centerline=np.array([[0.0, 5.0], [9.0, 5.0]]))
+    out = build_lane_arrays((loop, tiny, good), FeatureConfig.av1(), IDENTITY)
+    assert out["lanes/lane_index"].tolist() == [1, 2]  # the loop's chord is zero: dropped
+    assert all(np.isfinite(v).all() for v in out.values() if v.dtype.kind == "f")

@@ -29,6 +29,7 @@ key                          shape                   content / frame
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from trajbench.features.config import FeatureConfig
 from trajbench.features.frames import (
@@ -84,7 +85,7 @@ def scene_frame(scene: Scene, config: FeatureConfig) -> SceneFrame:
 def select_actors(scene: Scene, config: FeatureConfig) -> np.ndarray:
     """Track indices of the kept actors, in the reference order.
 
-    AV1 (section 1.1): AGENT, AV, then the others in file order, dropping any not observed at the
+    AV1 (section 1.1): AGENT, AV, then the others by track id, dropping any not observed at the
     last observed step or farther than ``actor_radius`` from the AGENT there. AV2 (section 1.5):
     focal, AV, scored, unscored, fragments; drop tracks not observed at the last observed step,
     and unscored/fragment tracks whose first 50 states are all farther than ``far_from_map`` from
@@ -98,6 +99,8 @@ def select_actors(scene: Scene, config: FeatureConfig) -> np.ndarray:
     if config.layout == "av2":
         rank = {TrackCategory.SCORED: 0, TrackCategory.UNSCORED: 1, TrackCategory.FRAGMENT: 2}
         rest.sort(key=lambda i: rank.get(TrackCategory(cats[i]), 3))
+    else:  # the reference walks np.unique(TRACK_ID): sorted track ids
+        rest.sort(key=lambda i: tracks.ids[i])
     order = np.array(head + rest, dtype=np.int64)
     keep = tracks.valid[order, t_o].copy()
     keep[: len(head)] = True
@@ -105,29 +108,29 @@ def select_actors(scene: Scene, config: FeatureConfig) -> np.ndarray:
         dist = np.linalg.norm(tracks.positions[order, t_o] - tracks.positions[focal, t_o], axis=-1)
         keep &= (dist <= config.actor_radius) | (np.arange(len(order)) < len(head))
     if config.far_from_map is not None and scene.map.lanes:
-        far = _far_from_map(scene, order, config.far_from_map, config.observed_steps)
         droppable = np.isin(cats[order], (TrackCategory.UNSCORED, TrackCategory.FRAGMENT))
         droppable[: len(head)] = False
-        keep &= ~(far & droppable)
+        cand = np.flatnonzero(droppable & keep)
+        if len(cand):
+            keep[cand] &= ~_far_from_map(scene, order[cand], config.far_from_map,
+                                         config.observed_steps)
     return order[keep]
 
 
 def _far_from_map(scene: Scene, order: np.ndarray, threshold: float, first: int) -> np.ndarray:
-    """Bool per ordered track: its first `first` valid states are all > threshold from the map."""
+    """Bool per ordered track: its first `first` valid states are all > threshold from the map.
+
+    Nearest lane-centerline point by a KD-tree (memory linear in tracks and map points).
+    """
     tracks = scene.tracks
     map_pts = np.concatenate([lane.centerline for lane in scene.map.lanes])  # [M, 2]
     valid = tracks.valid[order]
-    rank = np.cumsum(valid, axis=1)  # 1-based rank of each valid state
-    use = valid & (rank <= first)
-    pts = tracks.positions[order]  # [N, T, 2]
-    # squared distance of every used point to its nearest map point, in chunks of tracks
-    near = np.full(valid.shape, np.inf)
-    idx = np.argwhere(use)
-    if len(idx):
-        p = pts[idx[:, 0], idx[:, 1]]
-        d2 = (p * p).sum(-1)[:, None] - 2 * p @ map_pts.T + (map_pts * map_pts).sum(-1)[None]
-        near[idx[:, 0], idx[:, 1]] = np.sqrt(np.maximum(d2.min(axis=1), 0.0))
-    return near.min(axis=1) > threshold
+    use = valid & (np.cumsum(valid, axis=1) <= first)  # the first `first` stored states
+    rows, steps = np.nonzero(use)
+    dist, _ = cKDTree(map_pts).query(tracks.positions[order][rows, steps], k=1)
+    nearest = np.full(len(order), np.inf)
+    np.minimum.at(nearest, rows, dist)
+    return nearest > threshold
 
 
 def actor_primitives(

@@ -27,8 +27,8 @@ def relative_pose_encoding(
 ) -> torch.Tensor:
     """RPE ``[B, 5, N, N]`` from scene-frame token centres and headings ``[B, N, 2]``.
 
-    Unbatched ``[N, 2]`` inputs give ``[5, N, N]``. Padded tokens (zero vectors) give zeros in
-    the angle channels; mask them downstream.
+    Unbatched ``[N, 2]`` inputs give ``[5, N, N]``. Rows and columns of padded tokens (zero
+    centre and heading) hold meaningless values; mask them downstream.
     """
     squeeze = ctrs.dim() == 2
     if squeeze:
