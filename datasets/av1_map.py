@@ -26,7 +26,6 @@ from pathlib import Path
 import numpy as np
 
 from trajbench.adapter import DatasetConfigError
-
 from trajbench.scene import DrivableRaster, LaneSegment, LaneType, TurnDirection
 
 #: the official city ids used in the map file names

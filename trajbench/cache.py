@@ -10,10 +10,12 @@ Layout of one cache::
 ``version`` hashes the adapter's fingerprint (its source and, for AV2, the av2 version), the
 feature config and the source code of the modules that shape the features, so a change to any
 of them starts a new cache rather than mixing old and new scenes; ``inputs`` hashes the list of
-scenario files and the shard size. A shard holds up to ``shard_size`` consecutive scenario files: for
-every feature key ``k`` the scenes' arrays concatenated along axis 0 (``a/k``) and their lengths
-(``n/k``); its JSON metadata lists the input files, the scenes' string metadata and the files
-that failed with the reason. Shards are written to a temporary name and renamed, so a killed run
+scenario files and the shard size.
+
+A shard holds up to ``shard_size`` consecutive scenario files: for every feature key ``k`` the
+scenes' arrays concatenated along axis 0 (``a/k``) and their lengths (``n/k``); its JSON
+metadata lists the input files, the scenes' string metadata and the files that failed with the
+reason. Shards are written to a temporary name and renamed, so a killed run
 leaves only complete shards, and a re-run skips every shard whose input files match.
 """
 
