@@ -56,14 +56,18 @@ def scenes(layout: str, flip: bool):
                       types=[ObjectType.VEHICLE, ObjectType.CYCLIST], **kwargs)
 
 
-@pytest.mark.parametrize("layout", ["av1", "av2"])
-def test_fixed_mirror_equals_features_of_the_mirrored_scene(layout):
+def plain_flipped_mirrored(layout: str, mode: str):
+    """Tensors of the scene, of the truly mirrored scene, and of the scene mirrored by `mode`."""
     cfg = FeatureConfig.for_dataset(layout)
     prims = build_primitives(scenes(layout, flip=False), cfg).arrays
-    plain = assemble(prims, cfg)
     flipped = build_features(scenes(layout, flip=True), cfg).arrays
-    ac, sc = mirror(prims, layout, "fixed")
-    mirrored = assemble(ac, cfg, sc)
+    ac, sc = mirror(prims, layout, mode)
+    return assemble(prims, cfg), flipped, assemble(ac, cfg, sc)
+
+
+@pytest.mark.parametrize("layout", ["av1", "av2"])
+def test_fixed_mirror_equals_features_of_the_mirrored_scene(layout):
+    plain, flipped, mirrored = plain_flipped_mirrored(layout, "fixed")
     for key, expected in flipped.items():
         if key.startswith("scene/"):
             continue
@@ -73,12 +77,7 @@ def test_fixed_mirror_equals_features_of_the_mirrored_scene(layout):
 
 @pytest.mark.parametrize("layout", ["av1", "av2"])
 def test_reference_mirror_leaves_scene_centric_inputs_unmirrored(layout):
-    cfg = FeatureConfig.for_dataset(layout)
-    prims = build_primitives(scenes(layout, flip=False), cfg).arrays
-    plain = assemble(prims, cfg)
-    flipped = build_features(scenes(layout, flip=True), cfg).arrays
-    ac, sc = mirror(prims, layout, "reference")
-    ref = assemble(ac, cfg, sc)
+    plain, flipped, ref = plain_flipped_mirrored(layout, "reference")
     for key in ("agents/history", "agents/future", "agents/ctrs", "agents/vecs", "lanes/ctrs",
                 "lanes/vecs"):
         assert np.allclose(ref[key], flipped[key], atol=1e-4), key
