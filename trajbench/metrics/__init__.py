@@ -1,0 +1,1 @@
+"""Trajectory-forecasting metrics, exact to the official Argoverse evaluators."""
