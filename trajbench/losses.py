@@ -1,0 +1,135 @@
+"""The reference training losses (section 4.1) as reusable pieces.
+
+All functions take flat agents: predictions ``[N, K, T, 2]`` and targets ``[N, T, 2]`` in each
+agent's local frame with validity ``[N, T]``; a padded batch ``[B, A, ...]`` is flattened with its
+agent mask first (`flatten_agents`).
+
+* `last_valid_step`: the reference's ``argmax_t (v_t + 0.1 t / T)``; an agent with no valid
+  step is unusable.
+* `winner_take_all`: per agent, the mode whose position at the last valid step is closest to
+  the target (first minimum on ties); returns the distances of every mode too.
+* `smooth_l1_regression`: smooth-L1 (beta 1) of the winning mode over valid steps, summed over
+  x and y and divided by the number of valid (agent, step) pairs (not by 2x that).
+* `max_margin_classification`: on probabilities, for agents whose winner is within ``cls_th``
+  and modes farther than ``cls_ignore`` beyond it: mean of ``max(0, margin - (p* - p_k))`` over
+  the violating terms.
+* `dgfnet_loss`: ``0.7 x final-head regression + 0.1 x classification + 0.2 x first-stage
+  regression``, the first stage reusing the final head's winning mode; all agents or focal only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+EPS = 1e-10
+
+
+def flatten_agents(mask: torch.Tensor, *tensors: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """Select the real agents of padded ``[B, A, ...]`` tensors: each becomes ``[N, ...]``."""
+    return tuple(t[mask] for t in tensors)
+
+
+def last_valid_step(valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(last [N], usable [N])``: index of the last valid step, and whether any step is valid."""
+    t = valid.shape[-1]
+    score = valid.float() + 0.1 * torch.arange(t, device=valid.device, dtype=torch.float32) / t
+    best, last = score.max(dim=-1)
+    return last, best > 1.0
+
+
+def winner_take_all(
+    pred: torch.Tensor, gt: torch.Tensor, last: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(best [N], dist [N, K])``: distances at each agent's step `last` and the closest mode."""
+    n = torch.arange(len(pred), device=pred.device)
+    at_last = pred[n, :, last]  # [N, K, 2]
+    dist = torch.linalg.vector_norm(at_last - gt[n, last][:, None], dim=-1)
+    return dist.argmin(dim=-1), dist
+
+
+def smooth_l1_regression(
+    pred: torch.Tensor, best: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor
+) -> torch.Tensor:
+    """Smooth-L1 of mode `best` against `gt` over valid steps / number of valid steps."""
+    chosen = pred[torch.arange(len(pred), device=pred.device), best]  # [N, T, 2]
+    loss = F.smooth_l1_loss(chosen[valid], gt[valid], reduction="sum", beta=1.0)
+    return loss / (valid.sum() + EPS)
+
+
+def max_margin_classification(
+    prob: torch.Tensor, dist: torch.Tensor, best: torch.Tensor, cls_th: float = 2.0,
+    cls_ignore: float = 0.2, margin: float = 0.2,
+) -> torch.Tensor:
+    """The reference max-margin loss on probabilities ``[N, K]`` given WTA distances."""
+    n = torch.arange(len(prob), device=prob.device)
+    min_dist = dist[n, best]
+    gap = prob[n, best][:, None] - prob  # [N, K]
+    considered = (min_dist < cls_th)[:, None] & (dist - min_dist[:, None] > cls_ignore)
+    violating = considered & (gap < margin)
+    total = (margin - gap)[violating].sum()
+    return total / (violating.sum() + EPS)
+
+
+@dataclass(frozen=True)
+class DGFNetLossConfig:
+    """Weights and thresholds of the reference loss (DGF config; paper alpha/beta/lambda)."""
+
+    reg_coef: float = 0.7
+    cls_coef: float = 0.1
+    first_stage_coef: float = 0.2
+    cls_th: float = 2.0
+    cls_ignore: float = 0.2
+    margin: float = 0.2
+    focal_only: bool = False
+
+
+def dgfnet_loss(
+    prob: torch.Tensor,
+    traj_final: torch.Tensor,
+    traj_first_stage: torch.Tensor | None,
+    gt: torch.Tensor,
+    valid: torch.Tensor,
+    is_focal: torch.Tensor | None = None,
+    config: DGFNetLossConfig = DGFNetLossConfig(),
+) -> dict[str, torch.Tensor]:
+    """The DGFNet composite loss over flat agents (agent-local frames).
+
+    Args:
+        prob: ``[N, K]`` final-head probabilities (softmax).
+        traj_final: ``[N, K, T, 2]`` final-head trajectories.
+        traj_first_stage: ``[N, K, T, 2]`` first-stage trajectories, or None (Agent-Base and
+            other single-head models: the term is 0).
+        gt: ``[N, T, 2]`` targets; valid: ``[N, T]`` bool.
+        is_focal: ``[N]`` bool, required when ``config.focal_only``.
+
+    Returns:
+        ``reg_loss`` (weighted final-head regression), ``reg_loss_final`` (weighted first-stage
+        regression, the reference's name), ``cls_loss`` (weighted) and their sum ``loss``.
+    """
+    keep = torch.ones(len(gt), dtype=torch.bool, device=gt.device)
+    if config.focal_only:
+        if is_focal is None:
+            raise ValueError("focal_only needs is_focal")
+        keep = is_focal.bool()
+    last, usable = last_valid_step(valid)
+    keep = keep & usable
+    prob, traj_final, gt, valid, last = prob[keep], traj_final[keep], gt[keep], valid[keep], \
+        last[keep]
+    best, dist = winner_take_all(traj_final, gt, last)
+    reg = smooth_l1_regression(traj_final, best, gt, valid)
+    cls = max_margin_classification(prob, dist, best, config.cls_th, config.cls_ignore,
+                                    config.margin)
+    if traj_first_stage is not None:
+        first = smooth_l1_regression(traj_first_stage[keep], best, gt, valid)
+    else:
+        first = reg.new_zeros(())
+    out = {
+        "reg_loss": config.reg_coef * reg,
+        "reg_loss_final": config.first_stage_coef * first,
+        "cls_loss": config.cls_coef * cls,
+    }
+    out["loss"] = out["reg_loss"] + out["reg_loss_final"] + out["cls_loss"]
+    return out
