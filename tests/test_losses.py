@@ -92,3 +92,17 @@ def test_reference_loss_reproduced(reference):
     for key in ("reg_loss", "reg_loss_final", "cls_loss", "loss"):
         expected = outputs["loss"][key]
         assert math.isclose(loss[key].item(), expected, rel_tol=1e-4), (key, loss[key], expected)
+
+
+def test_wta_head_switch():
+    torch.manual_seed(1)
+    final, first = torch.randn(4, 6, 30, 2), torch.randn(4, 6, 30, 2)
+    gt, prob = torch.randn(4, 30, 2), torch.softmax(torch.randn(4, 6), -1)
+    valid = torch.ones(4, 30, dtype=torch.bool)
+    by_first = dgfnet_loss(prob, final, first, gt, valid,
+                           config=DGFNetLossConfig(wta_head="first_stage"))
+    best, _ = winner_take_all(first, gt, torch.full((4,), 29))
+    expected = 0.2 * smooth_l1_regression(first, best, gt, valid)
+    assert torch.allclose(by_first["reg_loss_final"], expected)
+    with pytest.raises(ValueError, match="wta_head"):
+        dgfnet_loss(prob, final, first, gt, valid, config=DGFNetLossConfig(wta_head="x"))

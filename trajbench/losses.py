@@ -14,7 +14,8 @@ agent mask first (`flatten_agents`).
   and modes farther than ``cls_ignore`` beyond it: mean of ``max(0, margin - (p* - p_k))`` over
   the violating terms.
 * `dgfnet_loss`: ``0.7 x final-head regression + 0.1 x classification + 0.2 x first-stage
-  regression``, the first stage reusing the final head's winning mode; all agents or focal only.
+  regression``, the first stage reusing the final head's winning mode (``wta_head`` can make the
+  first stage choose instead); all agents or focal only.
 """
 
 from __future__ import annotations
@@ -84,6 +85,8 @@ class DGFNetLossConfig:
     cls_ignore: float = 0.2
     margin: float = 0.2
     focal_only: bool = False
+    #: the head whose endpoints choose the winning mode for both heads ("final": reference)
+    wta_head: str = "final"
 
 
 def dgfnet_loss(
@@ -118,7 +121,12 @@ def dgfnet_loss(
     keep = keep & usable
     prob, traj_final, gt, valid, last = prob[keep], traj_final[keep], gt[keep], valid[keep], \
         last[keep]
-    best, dist = winner_take_all(traj_final, gt, last)
+    if config.wta_head not in ("final", "first_stage"):
+        raise ValueError(f"wta_head must be 'final' or 'first_stage', not {config.wta_head!r}")
+    if config.wta_head == "first_stage" and traj_first_stage is None:
+        raise ValueError("wta_head='first_stage' needs traj_first_stage")
+    chooser = traj_final if config.wta_head == "final" else traj_first_stage[keep]
+    best, dist = winner_take_all(chooser, gt, last)
     reg = smooth_l1_regression(traj_final, best, gt, valid)
     cls = max_margin_classification(prob, dist, best, config.cls_th, config.cls_ignore,
                                     config.margin)
