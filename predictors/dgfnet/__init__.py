@@ -1,0 +1,1 @@
+"""DGFNet (RA-L 2025) and its ablation rows."""
