@@ -1,1 +1,3 @@
 """Built-in predictor plugins, installed as ``trajbench.predictors``."""
+
+from . import constant_velocity  # noqa: F401  (registers "constant_velocity")
