@@ -21,6 +21,9 @@ def test_list(capsys):
     assert main(["list"]) == 0
     out = capsys.readouterr().out
     assert "datasets:" in out and "av2 " in out and "synthetic" in out
+    assert main(["list", "--params"]) == 0
+    out = capsys.readouterr().out
+    assert "constant_velocity            0  Constant-velocity" in out
 
 
 def test_inspect_json_matches_the_file(av2_root, capsys):

@@ -38,6 +38,15 @@ def _parse_options(pairs: list[str]) -> dict[str, object]:
     return out
 
 
+def _param_count(entry) -> str:
+    """Parameter count of a predictor built with its default config, for ``list --params``."""
+    try:
+        model = entry.build()
+    except Exception as exc:  # a plugin that cannot be built still gets listed
+        return f"[cannot build: {type(exc).__name__}]"
+    return f"{sum(p.numel() for p in model.parameters()):>11,}"
+
+
 def cmd_list(args: argparse.Namespace) -> int:
     for title, registry in (("predictors", PREDICTORS), ("datasets", DATASETS)):
         entries = list(registry)
@@ -46,7 +55,8 @@ def cmd_list(args: argparse.Namespace) -> int:
             print("  (none registered)")
         width = max((len(e.name) for e in entries), default=0)
         for e in entries:
-            print(f"  {e.name:<{width}}  {e.description}")
+            params = f"  {_param_count(e)}" if args.params and registry is PREDICTORS else ""
+            print(f"  {e.name:<{width}}{params}  {e.description}")
         for name, err in registry.load_errors.items():
             print(f"  {name:<{width}}  [failed to load: {err}]")
     return 0
@@ -222,6 +232,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
     p = sub.add_parser("list", help="registered predictors and datasets")
+    p.add_argument("--params", action="store_true", help="also print each predictor's "
+                   "parameter count (default config)")
     p.set_defaults(func=cmd_list)
 
     data = sub.add_parser("data", help="data utilities (synth)")
