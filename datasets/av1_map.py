@@ -304,7 +304,11 @@ def _load_npy(path: Path) -> np.ndarray:
 
 
 def read_raster(mask_path: str | Path, se2_path: str | Path) -> DrivableRaster:
-    """The drivable raster ``[H, W]`` (``[row, col]``, 1 m cells) and its image-to-city SE(2)."""
+    """The drivable raster ``[H, W]`` (``[row, col]``, 1 m cells) and its SE(2) matrix.
+
+    The matrix file is called ``npyimage_to_city`` but maps city to image coordinates, as
+    argoverse-api uses it (see `DrivableRaster`).
+    """
     mask_path, se2_path = Path(mask_path), Path(se2_path)
     mask = _load_npy(mask_path)
     if mask.ndim != 2 or not (mask.dtype == bool or np.issubdtype(mask.dtype, np.integer)):
@@ -320,7 +324,7 @@ def read_raster(mask_path: str | Path, se2_path: str | Path) -> DrivableRaster:
         or not np.allclose(rot @ rot.T, np.eye(2), atol=1e-4)
     ):
         raise MapError(se2_path, "not an SE(2) matrix (rotation, translation, last row 0 0 1)")
-    return DrivableRaster(mask=mask, image_to_city=se2)
+    return DrivableRaster(mask=mask, city_to_image=se2)
 
 
 def _read_bbox_table(files: MapFiles, lane_ids: np.ndarray) -> np.ndarray:

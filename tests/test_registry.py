@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 import textwrap
@@ -84,7 +85,7 @@ def test_outside_plugin_appears_in_trajbench_list(tmp_path):
     env = {**os.environ, "PYTHONPATH": str(site)}
     out = subprocess.run([sys.executable, "-m", "trajbench", "list"], env=env, check=True,
                          capture_output=True, text=True).stdout
-    assert "toy_forecaster  Toy forecaster shipped by an outside package." in out
+    assert re.search(r"toy_forecaster +Toy forecaster shipped by an outside package\.", out)
     assert "toy_data" in out and "Toy dataset shipped by an outside package." in out
     assert "broken_one" in out and "failed to load" in out
     plain = subprocess.run([sys.executable, "-m", "trajbench", "list"], check=True,

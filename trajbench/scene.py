@@ -166,17 +166,18 @@ class PedestrianCrossing:
 class DrivableRaster:
     """AV1's drivable-area raster: ``mask [H, W]`` (1 m cells, indexed ``[row, col]``).
 
-    ``image_to_city [3, 3]`` is the SE(2) matrix with ``city = M @ [col, row, 1]``.
+    ``city_to_image [3, 3]`` is the SE(2) matrix stored in AV1's
+    ``*_npyimage_to_city_se2_*.npy`` file. Despite that name, argoverse-api applies it to city
+    coordinates to get image coordinates, ``[col, row, 1] = M @ [x, y, 1]``, and so do we.
     """
 
     mask: np.ndarray
-    image_to_city: np.ndarray
+    city_to_image: np.ndarray
 
     def is_drivable(self, points: np.ndarray) -> np.ndarray:
-        """Bool ``[N]``: whether city-frame ``points [N, 2]`` fall on drivable cells."""
-        city_to_image = np.linalg.inv(self.image_to_city)
+        """Bool ``[N]``: whether city-frame ``points [N, 2]`` fall on drivable cells (floored)."""
         homog = np.concatenate([points, np.ones((len(points), 1))], axis=1)
-        img = np.floor((homog @ city_to_image.T)[:, :2]).astype(np.int64)
+        img = np.floor((homog @ self.city_to_image.T)[:, :2]).astype(np.int64)
         h, w = self.mask.shape
         inside = (img[:, 0] >= 0) & (img[:, 0] < w) & (img[:, 1] >= 0) & (img[:, 1] < h)
         out = np.zeros(len(points), dtype=bool)

@@ -8,7 +8,7 @@ files of a city (PIT 10314, MIA 10316), written into ``map_files/``:
 - ``pruned_argoverse_{CITY}_{ID}_vector_map.xml``: nodes (centerline points) and ways (lanes);
 - ``{CITY}_{ID}_driveable_area_mat_2019_05_28.npy``: uint8 ``[H, W]`` 1 m raster, ``[row, col]``;
 - ``{CITY}_{ID}_npyimage_to_city_se2_2019_05_28.npy``: float64 ``[3, 3]``, pure translation,
-  ``city_xy1 = M @ [col, row, 1]``;
+  ``[col, row, 1] = M @ [x, y, 1]`` (city to image, as argoverse-api applies it);
 - ``{CITY}_{ID}_ground_height_mat_2019_05_28.npy``: float32 ``[H, W]`` zeros;
 - ``{CITY}_{ID}_halluc_bbox_table.npy``: float64 ``[L, 4]`` (xmin, ymin, xmax, ymax) of each lane's
   centerline grown by half of a 3.8 m lane width, rows in XML order, and
@@ -70,7 +70,8 @@ def city_map_files(seed: int, city: str, tiles: int = TILES) -> dict[str, bytes]
     x0, y0 = CITY_ORIGINS[city]
     h, w = grid_shape(tiles)
     mask = pl.rasterize([p for net in nets for p in net.drivable], x0, y0, w, h)
-    se2 = np.array([[1.0, 0.0, x0], [0.0, 1.0, y0], [0.0, 0.0, 1.0]])
+    # the file named "npyimage_to_city" holds the city -> image matrix (argoverse-api's usage)
+    se2 = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]])
     half = 0.5 * HALLUC_WIDTH
     bbox = np.array(
         [[*(lane.centerline.min(0) - half), *(lane.centerline.max(0) + half)] for lane in lanes]

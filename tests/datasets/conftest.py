@@ -76,7 +76,8 @@ def write_av1_map(
         paths["raster"] = map_dir / f"{stem}_driveable_area_mat_2019_05_28.npy"
         paths["se2"] = map_dir / f"{stem}_npyimage_to_city_se2_2019_05_28.npy"
         np.save(paths["raster"], raster[0])
-        np.save(paths["se2"], raster[1])
+        # the test gives image -> city; the file holds city -> image (argoverse-api's usage)
+        np.save(paths["se2"], np.linalg.inv(raster[1]))
     if bbox_margin is not None:
         paths["table"] = map_dir / f"{stem}_halluc_bbox_table.npy"
         paths["json"] = map_dir / f"{stem}_tableidx_to_laneid_map.json"

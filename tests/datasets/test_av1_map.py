@@ -119,7 +119,7 @@ def test_raster_round_trip_and_is_drivable(city_dir: Path) -> None:
     raster = load_city_map(city_dir, "PIT").raster
     assert raster is not None
     np.testing.assert_array_equal(raster.mask, MASK)
-    np.testing.assert_array_equal(raster.image_to_city, SE2)
+    np.testing.assert_allclose(raster.city_to_image, np.linalg.inv(SE2))
     rows, cols = np.meshgrid(np.arange(30), np.arange(40), indexing="ij")
     centres = np.stack([cols.ravel() + 0.5 + 985.0, rows.ravel() + 0.5 + 1980.0], axis=1)
     np.testing.assert_array_equal(raster.is_drivable(centres), MASK.ravel() > 0)

@@ -110,14 +110,14 @@ def test_av1_raster_and_se2_match_the_lanes(av1_out: tuple[Path, SynthReport]) -
         assert 0.01 < mask.mean() < 0.3
         _, lanes = _read_map(map_dir, city)
         pts = np.concatenate([lane["xy"] for lane in lanes.values()])
-        img = np.floor((np.linalg.inv(se2) @ np.c_[pts, np.ones(len(pts))].T)[:2]).astype(int)
+        img = np.floor((se2 @ np.c_[pts, np.ones(len(pts))].T)[:2]).astype(int)  # city -> image
         cols, rows = img
         assert (cols >= 0).all() and (cols < mask.shape[1]).all()
         assert (rows >= 0).all() and (rows < mask.shape[0]).all()
         assert mask[rows, cols].all()  # every centerline node lies on a drivable cell
         # and the raster is not simply all drivable: 20 m beside a lane end it is mostly empty
         far = pts + np.array([25.0, 25.0])
-        fimg = np.floor((np.linalg.inv(se2) @ np.c_[far, np.ones(len(far))].T)[:2]).astype(int)
+        fimg = np.floor((se2 @ np.c_[far, np.ones(len(far))].T)[:2]).astype(int)
         inside = (fimg[0] < mask.shape[1]) & (fimg[1] < mask.shape[0])
         assert mask[fimg[1][inside], fimg[0][inside]].mean() < 0.6
 
