@@ -1,0 +1,200 @@
+"""DGFNet CPU speed: batch-1 and batch-16 forward, batch-16 training step, peak RSS.
+
+Usage: ``python benchmarks/dgfnet_speed.py --json OUT.json [--threads 2] [--repeats 5]``.
+
+Inputs are random but well-formed padded batches (`trajbench.predictors.dgfnet.synthetic`) of
+fixed scene sizes (actors x lane segments): 16 scenes for the batch-16 numbers and one 15x123
+scene for batch 1. A training step is forward, loss, backward and an Adam step. Times are the
+median of ``--repeats`` runs after one warm-up run.
+
+``--baseline`` also times the same model with its fusion transformer swapped for the reference's
+arithmetic (a Python loop over samples on unpadded tokens, repeated node copies, the 384-wide
+memory concatenation, full key/value projections of the N x N memories): the part that
+dominates the reference's run time (section 10). The rest of the reference's overheads (padding
+loops, per-call NaN asserts) are not reproduced, so the baseline is a lower bound on the
+reference's time. Both variants run in the same process on the same inputs, so their ratio is
+meaningful on a shared machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import resource
+import statistics
+import sys
+import time
+
+import torch
+import torch.nn.functional as F
+
+from trajbench.predictors.dgfnet import DGFNet, DGFNetConfig
+from trajbench.predictors.dgfnet.fusion import FusionNet
+from trajbench.predictors.dgfnet.synthetic import random_batch
+
+SIZES_B16 = [
+    (5, 134),
+    (7, 140),
+    (8, 147),
+    (9, 112),
+    (10, 100),
+    (11, 74),
+    (12, 166),
+    (13, 117),
+    (14, 93),
+    (15, 123),
+    (16, 60),
+    (18, 85),
+    (20, 128),
+    (22, 106),
+    (26, 185),
+    (34, 155),
+]
+SIZE_B1 = [(15, 123)]
+
+
+def reference_style_fusion(self: FusionNet, actors, lanes, agent_mask, lane_mask, rpe):
+    """`FusionNet.forward` computed the reference's way, one sample at a time."""
+    b, a, d = actors.shape
+    pa, pl = self.proj_actor(actors), self.proj_lane(lanes)
+    outs = []
+    for i in range(b):
+        na, nl = int(agent_mask[i].sum()), int(lane_mask[i].sum())
+        x = torch.cat([pa[i, :na], pl[i, :nl]])
+        idx = torch.cat([torch.arange(na), a + torch.arange(nl)])
+        edge = self.proj_rpe_scene(rpe[i][:, idx][:, :, idx].permute(1, 2, 0))  # [key, query, d]
+        for layer in self.fuse_scene.fusion:
+            n = x.shape[0]
+            src = x.unsqueeze(0).repeat(n, 1, 1)  # query token at [key, query]
+            tar = x.unsqueeze(1).repeat(1, n, 1)  # key token
+            mem = layer.proj_memory(torch.cat([edge, src, tar], dim=-1))
+            if layer.update_edge:
+                edge = layer.norm_edge(edge + layer.proj_edge(mem))
+            mha = layer.multihead_attn
+            att = F.multi_head_attention_forward(
+                x[None],
+                mem,
+                mem,
+                d,
+                mha.n_head,
+                mha.in_proj_weight,
+                mha.in_proj_bias,
+                None,
+                None,
+                False,
+                mha.dropout.p,
+                mha.out_proj.weight,
+                mha.out_proj.bias,
+                training=self.training,
+                need_weights=False,
+            )[0][0]
+            x = layer.norm2(x + layer.dropout2(att))
+            x = layer.norm3(
+                x + layer.dropout3(layer.linear2(layer.dropout(F.relu(layer.linear1(x)))))
+            )
+        out = x.new_zeros(a, d)
+        out[:na] = x[:na]
+        outs.append(out)
+    return torch.stack(outs)
+
+
+def _median_time(fn, repeats: int) -> float:
+    fn()  # warm-up
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def _peak_rss_mib() -> float:
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / (1024 * 1024) if sys.platform == "darwin" else peak / 1024
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--json", required=True, help="where to write the results")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument(
+        "--baseline",
+        action="store_true",
+        help="also time the reference-style fusion (slow) and report speed-ups",
+    )
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    model = DGFNet(DGFNetConfig())
+    b1 = random_batch(SIZE_B1, seed=0)
+    b16 = random_batch(SIZES_B16, seed=1)
+
+    result: dict = {}
+    variants = [("", FusionNet.forward)]
+    if args.baseline:
+        variants.append(("baseline_", reference_style_fusion))
+    for prefix, fusion_forward in variants:
+        FusionNet.forward = fusion_forward
+        result.update(_measure(model, b1, b16, args.repeats, prefix))
+    FusionNet.forward = variants[0][1]
+    if args.baseline:
+        with torch.no_grad():
+            model.eval()
+            ours = model(b16).trajs
+            FusionNet.forward = reference_style_fusion
+            base = model(b16).trajs
+            FusionNet.forward = variants[0][1]
+        result["baseline_max_abs_diff"] = float((ours - base)[b16["agents", "mask"]].abs().max())
+        for key in ("fwd_b1", "fwd_b16", "train_step_b16"):
+            result[f"speedup_{key}"] = result[f"baseline_{key}"] / result[key]
+    result.update(
+        {
+            "peak_rss_mib": _peak_rss_mib(),
+            "threads": args.threads,
+            "repeats": args.repeats,
+            "torch": torch.__version__,
+            "machine": platform.machine(),
+            "sizes_b16": SIZES_B16,
+            "size_b1": SIZE_B1,
+        }
+    )
+    with open(args.json, "w") as f:
+        json.dump(result, f, indent=2)
+    print(json.dumps({k: v for k, v in result.items() if not k.startswith("size")}, indent=2))
+    return result
+
+
+def _measure(model: DGFNet, b1, b16, repeats: int, prefix: str) -> dict:
+    model.eval()
+
+    def forward(batch):
+        def run() -> None:
+            with torch.no_grad():
+                model(batch)
+
+        return run
+
+    fwd_b1 = _median_time(forward(b1), repeats)
+    fwd_b16 = _median_time(forward(b16), repeats)
+
+    model.train()
+    opt = torch.optim.Adam(model.parameters(), lr=1e-4)
+
+    def train_step() -> None:
+        loss = model.loss(model(b16), b16)["loss"]
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+
+    train_b16 = _median_time(train_step, repeats)
+    return {
+        f"{prefix}fwd_b1": fwd_b1,
+        f"{prefix}fwd_b16": fwd_b16,
+        f"{prefix}train_step_b16": train_b16,
+    }
+
+
+if __name__ == "__main__":
+    main()

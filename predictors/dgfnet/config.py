@@ -1,0 +1,108 @@
+"""`DGFNetConfig`: the reference sizes (DGF config) and the ablation switches (section 2.4)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Any
+
+
+@dataclass(frozen=True)
+class DGFNetConfig:
+    """Sizes of DGFNet and which of its parts are active.
+
+    The defaults are the reference AV1 model (``DGFNet_cfg``); `av2` gives the Appendix C port.
+    Switches (section 2.4): ``agent_branch`` (agent-centric encoders + fusion transformer),
+    ``scene_branch`` (scene-centric encoders + SC interaction), ``dm`` (difficulty masker on the
+    first-stage trajectories), ``ffi`` (future-feature interaction) and ``sff`` (final decoder
+    fed by a concatenation of two 128-d streams). The first-stage decoder and the reliable
+    future-trajectory encoder exist when ``dm`` or ``ffi`` is on.
+    """
+
+    # inputs
+    in_actor: int = 3
+    in_lane: int = 10
+    in_lane_sc: int = 8
+    t_obs: int = 20
+    t_fut: int = 30
+    num_modes: int = 6
+    # encoders
+    d_actor: int = 128
+    n_fpn_scale: int = 3
+    d_lane: int = 128
+    num_groups: int = 1
+    # fusion transformer (agent-centric)
+    d_rpe_in: int = 5
+    d_rpe: int = 128
+    d_embed: int = 128
+    n_scene_layer: int = 4
+    n_edge_update_layers: int = 3
+    n_scene_head: int = 8
+    # attention blocks (scene-centric interaction, FFI)
+    n_interact: int = 3
+    n_head: int = 8
+    dropout: float = 0.1
+    # decoders
+    d_decoder_first: int = 128
+    d_decoder_final: int = 256
+    # switches
+    agent_branch: bool = True
+    scene_branch: bool = True
+    dm: bool = True
+    ffi: bool = True
+    sff: bool = True
+    tau: float = 5.0
+
+    def __post_init__(self) -> None:
+        if not (self.agent_branch or self.scene_branch):
+            raise ValueError("at least one of agent_branch / scene_branch must be on")
+        if (
+            self.d_actor != self.d_embed
+            or self.d_lane != self.d_embed
+            or self.d_rpe != self.d_embed
+        ):
+            raise ValueError("d_actor, d_lane, d_rpe and d_embed must be equal")
+        if self.first_stage and not self.scene_branch:
+            raise ValueError("dm / ffi need the scene branch (the first stage decodes its output)")
+        if (self.sff or self.ffi) and not (self.agent_branch and self.scene_branch):
+            raise ValueError("sff / ffi need both branches")
+        if self.ffi and not self.sff:
+            raise ValueError("ffi needs sff (its output is concatenated with the scene stream)")
+        if not self.sff and self.first_stage:
+            raise ValueError("dm without sff is not one of the reference configurations")
+        if self.sff and self.d_decoder_final != 2 * self.d_embed:
+            raise ValueError("d_decoder_final must be 2 * d_embed (a concatenation of two streams)")
+        if self.t_obs % (2 ** (self.n_fpn_scale - 1)):
+            raise ValueError("t_obs must halve exactly n_fpn_scale - 1 times")
+        if not 0 <= self.n_edge_update_layers <= self.n_scene_layer:
+            raise ValueError("n_edge_update_layers must be within [0, n_scene_layer]")
+
+    @property
+    def first_stage(self) -> bool:
+        """Whether the first-stage decoder and the future-trajectory encoder exist."""
+        return self.dm or self.ffi
+
+    @property
+    def final_input(self) -> str:
+        """What the final decoder consumes (section 2.4, last-but-one column)."""
+        if not self.sff:
+            return "agent" if self.agent_branch else "scene"
+        if self.ffi:
+            return "ffi+scene"
+        if self.first_stage:
+            return "agent+future"
+        return "agent+scene"
+
+    @property
+    def d_final(self) -> int:
+        """Width of the final decoder's input feature."""
+        return self.d_decoder_final if self.sff else self.d_embed
+
+    @classmethod
+    def av2(cls, **overrides: Any) -> DGFNetConfig:
+        """The AV2 sizes of Appendix C: 48 observed steps, 60 future, 4 FPN scales, 14/16/14."""
+        base = dict(in_actor=14, in_lane=16, in_lane_sc=14, t_obs=48, t_fut=60, n_fpn_scale=4)
+        base.update(overrides)
+        return cls(**base)
+
+    def with_(self, **overrides: Any) -> DGFNetConfig:
+        return replace(self, **overrides)

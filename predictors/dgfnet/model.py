@@ -1,0 +1,144 @@
+"""`DGFNet`: the whole predictor on padded batches (section 2.1), with the ablation switches.
+
+Data flow (full model): agent-centric actor/lane encoders → fusion transformer (Â); scene-centric
+actor/lane encoders (X, M̂) → SC interaction (X̂); first-stage decoder on X̂ → difficulty masker →
+future encoder (F̂); FFI: Â attends F̂, then M̂ (Ô); final decoder on ``[Ô; X̂]``.
+
+Everything is batched over samples with masks: encoders run on the real rows only and are
+scattered into zero-padded ``[B, A, d]`` / ``[B, L, d]`` slots; attention masks exclude padded
+keys; the fusion transformer works on real token pairs only (`fusion.PairIndex`).
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict
+from torch import nn
+
+from trajbench.forecast import Forecast, Predictor
+from trajbench.losses import DGFNetLossConfig, dgfnet_loss
+
+from .attention import QueryInteraction, SceneInteraction
+from .config import DGFNetConfig
+from .decoders import FinalDecoder, FutureEncoder, TrajectoryDecoder, difficulty_keep
+from .encoders import ActorEncoder, MapEncoder
+from .fusion import FusionNet
+
+FOCAL = 3
+
+
+def _encode_rows(encoder: nn.Module, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Run `encoder` on the real rows ``x[mask]`` and scatter into zero-padded ``[B, S, d]``."""
+    feats = encoder(x[mask])
+    out = feats.new_zeros(mask.shape + feats.shape[1:])
+    out[mask] = feats
+    return out
+
+
+class DGFNet(Predictor):
+    """DGFNet (RA-L 2025) and its ablation rows; agent-local ``K = 6`` forecasts for all agents."""
+
+    config_class = DGFNetConfig
+    layout = None
+    consumes = (
+        "agents/history",
+        "agents/history_sc",
+        "agents/mask",
+        "lanes/features",
+        "lanes/features_sc",
+        "lanes/mask",
+        "rpe",
+    )
+
+    def __init__(
+        self, config: DGFNetConfig | None = None, loss_config: DGFNetLossConfig | None = None
+    ) -> None:
+        super().__init__()
+        self.config = cfg = config or DGFNetConfig()
+        self.loss_config = loss_config or DGFNetLossConfig()
+        d = cfg.d_embed
+        if cfg.agent_branch:
+            self.actor_net_ac = ActorEncoder(cfg.in_actor, d, cfg.n_fpn_scale, cfg.num_groups)
+            self.lane_net_ac = MapEncoder(cfg.in_lane, d)
+            self.ac_am_fusion = FusionNet(
+                d,
+                cfg.d_rpe_in,
+                cfg.n_scene_layer,
+                cfg.n_edge_update_layers,
+                cfg.n_scene_head,
+                cfg.dropout,
+            )
+        if cfg.scene_branch:
+            self.actor_net_sc = ActorEncoder(cfg.in_actor, d, cfg.n_fpn_scale, cfg.num_groups)
+            self.lane_net_sc = MapEncoder(cfg.in_lane_sc, d)
+            self.interaction_module_sc_am = SceneInteraction(
+                cfg.n_interact, d, cfg.n_head, cfg.dropout
+            )
+        if cfg.first_stage:
+            self.trajectory_decoder_fe = TrajectoryDecoder(
+                cfg.d_decoder_first, cfg.num_modes, cfg.t_fut
+            )
+            self.rft_encoder = FutureEncoder(cfg.num_modes, cfg.t_fut, d)
+        if cfg.ffi:
+            self.interaction_module_af = QueryInteraction(
+                cfg.n_interact, d, cfg.n_head, cfg.dropout
+            )
+            self.interaction_module_al = QueryInteraction(
+                cfg.n_interact, d, cfg.n_head, cfg.dropout
+            )
+        self.trajectory_decoder_final = FinalDecoder(cfg.d_final, cfg.num_modes, cfg.t_fut)
+
+    def forward(self, batch: TensorDict) -> Forecast:
+        cfg = self.config
+        agent_mask = batch["agents", "mask"].bool()
+        lane_mask = batch["lanes", "mask"].bool()
+        extras: dict[str, torch.Tensor] = {}
+        agent_ac = scene_agents = lanes_sc = None
+        if cfg.agent_branch:
+            actors = _encode_rows(self.actor_net_ac, batch["agents", "history"], agent_mask)
+            lanes = _encode_rows(self.lane_net_ac, batch["lanes", "features"], lane_mask)
+            agent_ac = self.ac_am_fusion(actors, lanes, agent_mask, lane_mask, batch["rpe"])
+        if cfg.scene_branch:
+            actors_sc = _encode_rows(self.actor_net_sc, batch["agents", "history_sc"], agent_mask)
+            lanes_sc = _encode_rows(self.lane_net_sc, batch["lanes", "features_sc"], lane_mask)
+            scene_agents = self.interaction_module_sc_am(actors_sc, lanes_sc, agent_mask, lane_mask)
+        future = None
+        if cfg.first_stage:
+            first = self.trajectory_decoder_fe(scene_agents)
+            extras["first_stage"] = first
+            keep = difficulty_keep(first, cfg.tau)
+            extras["dm_keep"] = keep
+            if cfg.dm:
+                first = first * keep[:, :, None, None, None].to(first.dtype)
+            future = self.rft_encoder(first)
+        kind = cfg.final_input
+        if kind == "agent":
+            feat = agent_ac
+        elif kind == "scene":
+            feat = scene_agents
+        elif kind == "agent+scene":
+            feat = torch.cat([agent_ac, scene_agents], dim=-1)
+        elif kind == "agent+future":
+            feat = torch.cat([agent_ac, future], dim=-1)
+        else:  # "ffi+scene"
+            h = self.interaction_module_af(agent_ac, future, agent_mask, agent_mask)
+            o = self.interaction_module_al(h, lanes_sc, agent_mask, lane_mask)
+            feat = torch.cat([o, scene_agents], dim=-1)
+        trajs, probs = self.trajectory_decoder_final(feat)
+        return Forecast(trajs=trajs, probs=probs, extras=extras)
+
+    def loss(self, forecast: Forecast, batch: TensorDict) -> dict[str, torch.Tensor]:
+        """The reference loss (`trajbench.losses.dgfnet_loss`) over the real agents."""
+        mask = batch["agents", "mask"].bool()
+        first = forecast.extras.get("first_stage")
+        return dgfnet_loss(
+            forecast.probs[mask],
+            forecast.trajs[mask],
+            None if first is None else first[mask],
+            batch["agents", "future"][mask].to(forecast.trajs.dtype),
+            batch["agents", "future_mask"][mask].bool(),
+            is_focal=batch["agents", "category"][mask] == FOCAL
+            if ("agents", "category") in batch.keys(include_nested=True)
+            else None,
+            config=self.loss_config,
+        )

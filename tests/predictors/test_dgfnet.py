@@ -1,0 +1,91 @@
+"""DGFNet registry rows: parameter counts, shapes, forward + backward, and a short fit.
+
+Parameter counts are pinned to the section 2.4 table. They include the 2,304 parameters of the
+18 attention key biases (``*.multiheadattention.key.bias``) that the reference keeps but never
+applies (the full model's count with them is 4,460,327); rows without those blocks have fewer.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from trajbench.predictors.dgfnet import DGFNetConfig
+from trajbench.predictors.dgfnet.synthetic import random_batch
+from trajbench.registry import PREDICTORS
+
+COUNTS = {
+    "dgfnet_scene_base": 1_894_435,
+    "dgfnet_agent_base": 1_510_307,
+    "dgfnet_sff": 3_568_227,
+    "dgfnet_ffi_sff": 4_460_327,
+    "dgfnet_dm_sff": 3_861_287,
+    "dgfnet": 4_460_327,
+}
+FIRST_STAGE = {"dgfnet", "dgfnet_ffi_sff", "dgfnet_dm_sff"}
+SIZES = [(3, 6), (1, 2), (2, 4)]
+
+
+@pytest.mark.parametrize("name", list(COUNTS))
+def test_parameter_count(name):
+    assert PREDICTORS.get(name).build().num_parameters() == COUNTS[name]
+
+
+def test_registry_rows_and_descriptions():
+    assert set(COUNTS) <= set(PREDICTORS.names("dgfnet*"))
+    for name in COUNTS:
+        assert PREDICTORS.get(name).description
+
+
+@pytest.mark.parametrize("name", list(COUNTS))
+def test_forward_backward_shapes(name):
+    torch.manual_seed(0)
+    model = PREDICTORS.get(name).build()
+    model.train()
+    batch = random_batch(SIZES, seed=1)
+    out = model(batch)
+    b, a = batch["agents", "mask"].shape
+    assert out.trajs.shape == (b, a, 6, 30, 2)
+    assert out.probs.shape == (b, a, 6)
+    torch.testing.assert_close(out.probs.sum(-1), torch.ones(b, a))
+    if name in FIRST_STAGE:
+        assert out.extras["first_stage"].shape == (b, a, 6, 30, 2)
+        assert out.extras["dm_keep"].shape == (b, a) and out.extras["dm_keep"].dtype == torch.bool
+    else:
+        assert "first_stage" not in out.extras
+    losses = model.loss(out, batch)
+    assert (losses["reg_loss_final"] > 0) == (name in FIRST_STAGE)
+    losses["loss"].backward()
+    grads = [p.grad for n, p in model.named_parameters() if not n.endswith("key.bias")]
+    assert all(g is not None and torch.isfinite(g).all() for g in grads)
+
+
+def test_loss_decreases_on_fixed_batch():
+    torch.manual_seed(0)
+    model = PREDICTORS.get("dgfnet").build()
+    model.train()
+    batch = random_batch([(2, 3), (1, 2)], seed=2)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    history = []
+    for _ in range(20):
+        loss = model.loss(model(batch), batch)["loss"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        history.append(float(loss.detach()))
+    assert history[-1] < 0.5 * history[0]
+
+
+def test_av2_sizes_run():
+    cfg = DGFNetConfig.av2()
+    model = PREDICTORS.get("dgfnet").build(cfg)
+    batch = random_batch([(2, 3)], cfg, seed=3)
+    out = model(batch)
+    assert out.trajs.shape == (1, 2, 6, 60, 2)
+
+
+def test_invalid_switches_rejected():
+    with pytest.raises(ValueError):
+        DGFNetConfig(agent_branch=False, scene_branch=False)
+    with pytest.raises(ValueError):
+        DGFNetConfig(agent_branch=False)  # ffi/sff need both branches
