@@ -215,10 +215,12 @@ def test_zero_probability_modes():
 def test_reference_model_with_more_modes_than_k():
     # K = 8 modes per model, k = 6: the reference init uses model 1's 6 most probable modes.
     trajs, probs = forecasts(20, models=2, modes=8, seed=13)
-    out, p, info = kmeans_ensemble(trajs, probs, reference_model=1, return_info=True)
+    out, p, info = kmeans_ensemble(trajs, probs, init="reference", reference_model=1,
+                                   return_info=True)
     assert out.shape == (20, 6, 30, 2) and info.converged.all()
     torch.testing.assert_close(p.sum(1), torch.ones(20, dtype=torch.float64))
-    _, _, one = kmeans_ensemble(trajs, probs, reference_model=1, max_iter=1, return_info=True)
+    _, _, one = kmeans_ensemble(trajs, probs, init="reference", reference_model=1, max_iter=1,
+                                return_info=True)
     seeds = probs[:, 8:].argsort(1)[:, 2:] + 8  # model 1's 6 most probable modes
     # After one step, each seed sits in its own cluster (the seeds are distinct points).
     assert (one.labels.gather(1, seeds).sort(1).values == torch.arange(6)).all()
@@ -226,9 +228,9 @@ def test_reference_model_with_more_modes_than_k():
 
 def test_translation_and_numpy():
     trajs, probs = forecasts(30, seed=9)
-    out, p = kmeans_ensemble(trajs, probs)
+    out, p = kmeans_ensemble(trajs, probs, init="reference")
     shifted = (trajs + torch.tensor([4521.25, -1875.5], dtype=torch.float64)).numpy()
-    out_s, p_s = kmeans_ensemble(shifted, probs.numpy())
+    out_s, p_s = kmeans_ensemble(shifted, probs.numpy(), init="reference")
     assert isinstance(out_s, np.ndarray) and out_s.dtype == np.float64
     np.testing.assert_allclose(out_s - [4521.25, -1875.5], out.numpy(), atol=1e-9)
     np.testing.assert_allclose(p_s, p.numpy(), atol=1e-12)
@@ -254,11 +256,11 @@ def test_input_errors():
     with pytest.raises(ValueError, match="k must be"):
         kmeans_ensemble(trajs, probs, k=31)
     with pytest.raises(ValueError, match="cannot infer"):
-        kmeans_ensemble(trajs, probs * 0.9)
+        kmeans_ensemble(trajs, probs * 0.9, init="reference")
     with pytest.raises(ValueError, match="K = 6 >= k = 7"):
-        kmeans_ensemble(trajs, probs, k=7)
+        kmeans_ensemble(trajs, probs, init="reference", k=7)
     with pytest.raises(ValueError, match="reference_model"):
-        kmeans_ensemble(trajs, probs, reference_model=5)
+        kmeans_ensemble(trajs, probs, init="reference", reference_model=5)
     with pytest.raises(ValueError, match="features must be"):
         kmeans_ensemble(trajs, probs, features="endpoints")
     with pytest.raises(ValueError, match="out of range"):
@@ -338,7 +340,7 @@ def test_inertia_against_sklearn():
     cluster = pytest.importorskip("sklearn.cluster")
     trajs, probs = forecasts(300, seed=12)
     ends, w = trajs[:, :, -1].numpy(), probs.numpy()
-    _, _, ref = kmeans_ensemble(trajs, probs, return_info=True)
+    _, _, ref = kmeans_ensemble(trajs, probs, init="reference", return_info=True)
     _, _, pp = kmeans_ensemble(trajs, probs, init="kmeans++", return_info=True)
     same_init = np.empty(300)
     default = np.empty(300)
