@@ -1,6 +1,3 @@
-"""Built-in predictor plugins, installed as ``trajbench.predictors``."""
+"""Built-in predictor plugins, installed as ``trajbench.predictors``; importing registers them."""
 
-from . import (
-    constant_velocity,  # noqa: F401  (registers "constant_velocity")
-    dgfnet,  # noqa: F401  (registers the dgfnet* predictors)
-)
+from . import constant_velocity, dgfnet, lanegcn  # noqa: F401

@@ -25,6 +25,7 @@ PARAMETERS = {
     "dgfnet_ffi_sff": 4_460_327,
     "dgfnet_scene_base": 1_894_435,
     "dgfnet_sff": 3_568_227,
+    "lanegcn": 3_701_161,
 }
 NAMES = PREDICTORS.names()
 
@@ -59,13 +60,11 @@ def build(name: str) -> torch.nn.Module:
 
 
 def test_every_predictor_is_pinned():
-    assert set(NAMES) <= set(PARAMETERS) | {"lanegcn"}
+    assert set(NAMES) == set(PARAMETERS)
 
 
 @pytest.mark.parametrize("name", NAMES)
 def test_parameter_count(name):
-    if name not in PARAMETERS:
-        pytest.skip(f"{name}: count pinned in its own test module")
     assert sum(p.numel() for p in build(name).parameters()) == PARAMETERS[name]
 
 
