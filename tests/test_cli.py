@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
+import torch
 
 from trajbench.cli import build_parser, main
+from trajbench.registry import PREDICTORS
 
 
 def test_help_lists_every_command(capsys):
@@ -72,3 +75,21 @@ def test_parser_rejects_unknown_dataset(tmp_path, capsys):
     assert code == 2 and "unknown dataset 'nope'" in capsys.readouterr().err
     assert build_parser().parse_args(["data", "synth", "--format", "av1", "--out", "o",
                                       "--scenes", "3"]).seed == 0
+
+
+def test_import_checkpoint(tmp_path, capsys):
+    fixture = Path(__file__).resolve().parents[1].parent / "shared" / "fixtures" / \
+        "dgfnet-reference" / "weights.pt"
+    if not fixture.is_file():
+        pytest.skip(f"reference weights not found at {fixture}")
+    wrapped = tmp_path / "ckpt.tar"
+    reference = torch.load(fixture, weights_only=True)
+    torch.save({"epoch": 3, "state_dict": {f"module.{k}": v for k, v in reference.items()}},
+               wrapped)
+    assert main(["import-checkpoint", str(wrapped), "--out", str(tmp_path / "ours.pt")]) == 0
+    assert "4,460,327 parameters" in capsys.readouterr().out
+    saved = torch.load(tmp_path / "ours.pt", weights_only=True)
+    model = PREDICTORS.get("dgfnet").build()
+    model.load_state_dict(saved["state_dict"], strict=True)
+    key = "trajectory_decoder_final.cls.6.bias"
+    assert torch.equal(model.state_dict()[key], reference[key])

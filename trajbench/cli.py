@@ -18,6 +18,7 @@ typical session:
   trajbench preprocess --dataset synthetic --root data/synth --split train --out cache
   trajbench inspect data/synth/train/<id>/scenario_<id>.parquet
   trajbench quickstart                              all of the above on a small default
+  trajbench import-checkpoint CKPT --out dgfnet.pt  an authors' DGFNet checkpoint, for trajbench
 
 datasets: av2 (ROOT/<split>/<id>/scenario_<id>.parquet + map JSON), av1 (ROOT/<split>/data/*.csv,
 maps with --map-dir), synthetic (output of `trajbench data synth`, either format).
@@ -198,6 +199,21 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_import_checkpoint(args: argparse.Namespace) -> int:
+    import torch
+
+    from trajbench.predictors.dgfnet.importer import from_reference_checkpoint
+
+    model = from_reference_checkpoint(args.checkpoint)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    torch.save({"predictor": "dgfnet", "state_dict": model.state_dict()}, out)
+    count = sum(p.numel() for p in model.parameters())
+    print(f"imported {args.checkpoint} into trajbench's dgfnet ({count:,} parameters); "
+          f"wrote {out} (load with torch.load(path, weights_only=True))")
+    return 0
+
+
 def cmd_quickstart(args: argparse.Namespace) -> int:
     from trajbench.batch import SceneDataset, collate_scenes
     from trajbench.datasets.synthetic import generate
@@ -281,6 +297,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--split", default=None, help="default: from the path (train/val/test)")
     p.add_argument("--map-dir", default=None, help="AV1 map_files folder")
     p.set_defaults(func=cmd_inspect)
+
+    p = sub.add_parser("import-checkpoint", help="import an authors' DGFNet checkpoint",
+                       description="Load a checkpoint or state dict saved by the reference "
+                                   "DGFNet code (strict key and shape check) and write it as a "
+                                   "trajbench dgfnet state dict.")
+    p.add_argument("checkpoint", help="reference .pt/.tar file (state dict, or a dict holding it)")
+    p.add_argument("--out", required=True, help="output .pt file")
+    p.set_defaults(func=cmd_import_checkpoint)
 
     p = sub.add_parser("quickstart", help="synthesise, preprocess and batch a small dataset",
                        description="The embedded default job: synthesise a small AV2-format "

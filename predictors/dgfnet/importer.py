@@ -65,7 +65,8 @@ def load_reference_state_dict(
 def from_reference_checkpoint(path: str | Path, config=None, **model_kwargs):
     """Build a `DGFNet` (default config) and load a reference checkpoint or state dict file.
 
-    Accepts a bare state dict or a dict holding it under ``state_dict`` / ``model_state_dict``.
+    Accepts a bare state dict or a dict holding it under ``state_dict`` / ``model_state_dict``;
+    a ``module.`` prefix (checkpoints saved from ``nn.DataParallel``) is stripped.
     """
     from .config import DGFNetConfig
     from .model import DGFNet
@@ -75,6 +76,8 @@ def from_reference_checkpoint(path: str | Path, config=None, **model_kwargs):
         if isinstance(obj, Mapping) and name in obj and isinstance(obj[name], Mapping):
             obj = obj[name]
             break
+    if obj and all(k.startswith("module.") for k in obj):
+        obj = {k[len("module."):]: v for k, v in obj.items()}
     model = DGFNet(config or DGFNetConfig(), **model_kwargs)
     load_reference_state_dict(model, obj)
     return model
