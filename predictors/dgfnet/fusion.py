@@ -48,7 +48,9 @@ class PairIndex:
 
 
 def _linear_norm_relu(c_in: int, c_out: int) -> nn.Sequential:
-    return nn.Sequential(nn.Linear(c_in, c_out), nn.LayerNorm(c_out), nn.ReLU())
+    # in-place ReLU on the LayerNorm output is autograd-safe (LayerNorm's backward does not need
+    # its output) and saves one [pairs, d] allocation per block
+    return nn.Sequential(nn.Linear(c_in, c_out), nn.LayerNorm(c_out), nn.ReLU(inplace=True))
 
 
 class MemoryAttention(nn.Module):
