@@ -253,3 +253,22 @@ def test_fewer_modes_than_k_and_dtype() -> None:
     assert m["min_fde"].dtype == torch.float32
     torch.testing.assert_close(m["min_fde"], torch.full((3,), math.sqrt(2)))
     torch.testing.assert_close(m["brier_min_fde"], torch.full((3,), math.sqrt(2) + 0.25))
+
+
+def test_broken_modes_never_win_and_broken_agents_count_as_misses():
+    gt = torch.zeros(3, 4, 2, dtype=torch.float64)
+    pred = torch.zeros(3, 2, 4, 2, dtype=torch.float64)
+    pred[:, 0] = float("nan")  # mode 0 broken for every agent
+    pred[0, 1, :, 0] = 1.0  # agent 0: mode 1 is 1 m off everywhere
+    pred[1, 1] = float("nan")  # agent 1: every mode broken
+    valid = torch.ones(3, 4, dtype=torch.bool)
+    valid[2] = False  # agent 2: no ground truth
+    prob = torch.tensor([[0.9, 0.1]] * 3, dtype=torch.float64)
+    out = displacement_metrics(pred, gt, prob, k=2, valid=valid)
+    # agent 0: the official strict "<" skips the NaN mode -> mode 1 wins (p* = 0.1)
+    assert out["min_fde"][0].item() == 1.0 and out["miss"][0].item() == 0.0
+    assert out["brier_min_fde"][0].item() == pytest.approx(1.0 + 0.81)
+    # agent 1: minFDE = inf and a miss, like the official loop (not silently dropped)
+    assert out["min_fde"][1].item() == float("inf") and out["miss"][1].item() == 1.0
+    # agent 2: nothing to evaluate
+    assert torch.isnan(out["min_fde"][2]) and torch.isnan(out["miss"][2])

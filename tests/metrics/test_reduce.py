@@ -90,3 +90,14 @@ def test_validation() -> None:
     with pytest.raises(ValueError, match="version"):
         MetricAccumulator.from_state_dict({"version": 99, "cells": []})
     assert cat_labels([TrackCategory.FOCAL, 0]).tolist() == ["focal", "fragment"]
+
+
+def test_infinite_values_poison_the_mean_and_nan_is_omitted():
+    acc = MetricAccumulator()
+    acc.update({"min_fde": np.array([1.0, np.nan, 3.0])})
+    assert acc.compute()["overall"]["min_fde"] == 2.0
+    acc.update({"min_fde": np.array([np.inf])})
+    assert acc.compute()["overall"]["min_fde"] == float("inf")
+    assert acc.omitted()["overall"]["min_fde"] == 1
+    again = MetricAccumulator.from_state_dict(acc.state_dict())
+    assert again.compute()["overall"]["min_fde"] == float("inf")

@@ -141,3 +141,19 @@ def test_validation() -> None:
         world_metrics(pred, torch.zeros(1, 2, 4, 2), torch.ones(1, 3) / 3, torch.ones(1, 2))
     with pytest.raises(ValueError, match="above 1"):
         world_metrics(pred, torch.zeros(1, 2, 4, 2), torch.ones(1, 3) * 2, torch.ones(1, 2) > 0)
+
+
+def test_broken_worlds_never_win_and_actors_without_ground_truth_are_left_out():
+    s, a, k, t = 1, 3, 2, 4
+    pred = torch.zeros(s, a, k, t, 2, dtype=torch.float64)
+    gt = torch.zeros(s, a, t, 2, dtype=torch.float64)
+    pred[0, :, 1, :, 0] = 1.0  # world 1: every actor 1 m off
+    pred[0, 1, 0] = float("nan")  # world 0 is broken for actor 1
+    scored = torch.ones(s, a, dtype=torch.bool)
+    valid = torch.ones(s, a, t, dtype=torch.bool)
+    valid[0, 2] = False  # actor 2 has no ground truth: left out
+    out = world_metrics(pred, gt, torch.tensor([[0.5, 0.5]], dtype=torch.float64), scored,
+                        valid=valid)
+    assert out["best_world"].tolist() == [1]
+    assert out["avg_min_fde"].item() == 1.0 and out["num_scored"].item() == 2.0
+    assert out["actor_mr"].item() == 0.0

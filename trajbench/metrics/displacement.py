@@ -54,6 +54,31 @@ def _ranked_errors(
     valid: Tensor | None,
     need_ade: bool,
 ) -> tuple[Tensor | None, Tensor, Tensor | None]:
+    """`_ranked_errors_raw` with non-finite errors of agents that have ground truth set to +inf.
+
+    A NaN or inf prediction then never wins the min-FDE choice (the official evaluator's strict
+    ``<`` skips it), and an agent whose kept modes are all broken gets minFDE = inf and a miss
+    instead of silently dropping out of the means. Agents without a valid ground-truth step
+    stay NaN (excluded, counted as omitted).
+    """
+    ade, fde, raw = _ranked_errors_raw(pred, gt, prob, kmax, valid, need_ade)
+    has_gt = (torch.ones(len(fde), dtype=torch.bool, device=fde.device) if valid is None
+              else valid.any(dim=-1))[:, None]
+    inf = torch.tensor(float("inf"), dtype=fde.dtype, device=fde.device)
+    fde = torch.where(has_gt & ~torch.isfinite(fde), inf, fde)
+    if ade is not None:
+        ade = torch.where(has_gt & ~torch.isfinite(ade), inf, ade)
+    return ade, fde, raw
+
+
+def _ranked_errors_raw(
+    pred: Tensor,
+    gt: Tensor,
+    prob: Tensor | None,
+    kmax: int,
+    valid: Tensor | None,
+    need_ade: bool,
+) -> tuple[Tensor | None, Tensor, Tensor | None]:
     """ADE / FDE / raw probabilities of the top ``kmax`` modes, columns in ranked order."""
     n, m = pred.shape[:2]
     if prob is None:

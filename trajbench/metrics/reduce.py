@@ -13,9 +13,11 @@ Rules:
   name (``"object_type"``, ``"category"``, ``"difficulty"``, ...) to ``[N]`` labels, which are
   compared as strings (``str(label)``; see :func:`track_category_labels` for readable
   categories).
-* **Non-finite values (NaN, inf) are left out of a metric's mean and counted** (``omitted``).
-  This is how agents without any valid ground-truth step drop out: the metric functions return
-  NaN for them.
+* **NaN values are left out of a metric's mean and counted** (``omitted``). This is how agents
+  without any valid ground-truth step drop out: the metric functions return NaN for them.
+* **+inf values count**: the metric functions give +inf to an agent whose kept predictions are
+  all non-finite, and the mean then is +inf, so broken predictions can never improve a score.
+  (-inf is not a metric value; it is omitted like NaN.)
 * ``compute()`` returns ``{"overall": cell, "by": {group: {label: cell}}}`` where a cell is
   ``{"n": rows, metric: mean, ...}``; a mean with no finite value is NaN.
 """
@@ -42,18 +44,25 @@ class _Stat:
     total: ExactSum = field(default_factory=ExactSum)
     count: int = 0
     omitted: int = 0
+    infinite: int = 0
 
     def add(self, values: np.ndarray) -> None:
         finite = np.isfinite(values)
         kept = values[finite]
+        posinf = int(np.isposinf(values).sum())
         self.total = self.total + ExactSum.of(kept)
         self.count += len(kept)
-        self.omitted += len(values) - len(kept)
+        self.infinite += posinf
+        self.omitted += len(values) - len(kept) - posinf
 
     def merge(self, other: _Stat) -> None:
         self.total = self.total + other.total
         self.count += other.count
         self.omitted += other.omitted
+        self.infinite += other.infinite
+
+    def mean(self) -> float:
+        return float("inf") if self.infinite else self.total.mean(self.count)
 
 
 @dataclass
@@ -132,8 +141,7 @@ class MetricAccumulator:
     def _means(cell: _Cell) -> dict[str, float]:
         out: dict[str, float] = {"n": cell.n}
         for name in sorted(cell.stats):
-            stat = cell.stats[name]
-            out[name] = stat.total.mean(stat.count)
+            out[name] = cell.stats[name].mean()
         return out
 
     def compute(self) -> dict[str, Any]:
@@ -167,6 +175,7 @@ class MetricAccumulator:
                     "sum": cell.stats[name].total.to_json(),
                     "count": cell.stats[name].count,
                     "omitted": cell.stats[name].omitted,
+                    "infinite": cell.stats[name].infinite,
                 }
                 for name in sorted(cell.stats)
             }
@@ -184,7 +193,8 @@ class MetricAccumulator:
             cell.n = int(entry["n"])
             for name, stat in entry["metrics"].items():
                 cell.stats[name] = _Stat(
-                    ExactSum.from_json(stat["sum"]), int(stat["count"]), int(stat["omitted"])
+                    ExactSum.from_json(stat["sum"]), int(stat["count"]), int(stat["omitted"]),
+                    int(stat.get("infinite", 0)),
                 )
         return acc
 

@@ -121,6 +121,12 @@ def world_metrics(
     flat_valid = None if valid is None else valid.reshape(s * a, t)
     ade, fde = ade_fde_per_mode(pred.reshape(s * a, k, t, 2), gt.reshape(s * a, t, 2), flat_valid)
     ade, fde = ade.reshape(s, a, k), fde.reshape(s, a, k)
+    if valid is not None:  # a scored actor without any valid ground-truth step is left out
+        scored = scored & valid.any(dim=-1)
+    # a NaN / inf prediction of a scored actor makes its world infinitely bad, so it never wins
+    inf = torch.tensor(float("inf"), dtype=fde.dtype, device=fde.device)
+    fde = torch.where(~torch.isfinite(fde), inf, fde)
+    ade = torch.where(~torch.isfinite(ade), inf, ade)
     zero = ade.new_zeros(())
     mask = scored[:, :, None]
     ade = torch.where(mask, ade, zero)
