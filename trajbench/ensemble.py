@@ -19,9 +19,10 @@ temporary near 2^21 elements; agents never interact, so chunking never changes a
   largest probability, so that every cluster has a positive weight and a defined mean; it adds
   nothing to the output probabilities (a cluster of only such modes is kept, with probability 0).
   An agent whose probabilities are all zero is treated as if all its modes were equally likely.
-- **Init** (deterministic): ``"kmeans++"`` is the default (measured: 8-11 % lower weighted
-  inertia than scikit-learn's default KMeans, while the reference-model init is about 1.7x
-  higher); ``"reference"`` starts from the modes of model
+- **Init** (deterministic): ``"kmeans++"`` is the default (measured on synthetic forecasts:
+  8-11 % lower weighted inertia than scikit-learn's default KMeans, i.e. one greedy k-means++
+  run with ``n_init="auto"``; about 8 % higher than ``n_init=10`` at the median; the
+  reference-model init is about 1.7x higher); ``"reference"`` starts from the modes of model
   ``reference_model`` (block ``[r*K, (r+1)*K)`` of the pooled axis; if K > k, its k most probable
   modes, kept in mode order). ``"kmeans++"`` is greedy weighted k-means++ on the agent's points
   sorted lexicographically by (features, weight): the first centre is drawn with probability
