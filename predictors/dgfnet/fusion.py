@@ -36,6 +36,24 @@ class PairIndex:
     grid: torch.Tensor
     query: torch.Tensor
     key: torch.Tensor
+    _scratch: torch.Tensor | None = None
+
+    def scatter(self, values: torch.Tensor) -> torch.Tensor:
+        """Pair rows ``[P, d]`` into the zero-padded query-major grid ``[B, N, N, d]``.
+
+        Without autograd the grid is allocated and zeroed once and reused by every layer (only
+        real pairs are ever written, so padded cells stay zero); with autograd each call gets a
+        fresh grid, since backward needs every layer's.
+        """
+        b, n = self.valid.shape
+        d = values.shape[-1]
+        if torch.is_grad_enabled():
+            grid = values.new_zeros(b * n * n, d).index_copy_(0, self.grid, values)
+        else:
+            if self._scratch is None or self._scratch.shape[-1] != d:
+                self._scratch = values.new_zeros(b * n * n, d)
+            grid = self._scratch.index_copy_(0, self.grid, values)
+        return grid.view(b, n, n, d)
 
     @classmethod
     def from_mask(cls, valid: torch.Tensor) -> PairIndex:
@@ -123,13 +141,14 @@ class FusionLayer(nn.Module):
         flat = x.reshape(b * n, d)
         node_q = F.linear(flat, w_q, lin.bias)
         node_k = F.linear(flat, w_k)
-        base = node_q.index_select(0, pairs.query) + node_k.index_select(0, pairs.key)
-        memory = torch.addmm(base, edge, w_e.t())
+        # W_e E_ji + (W_q x_i + b) + W_k x_j, accumulated in place on the [P, d] product
+        memory = torch.mm(edge, w_e.t())
+        memory += node_q.index_select(0, pairs.query)
+        memory += node_k.index_select(0, pairs.key)
         memory = self.proj_memory[2](self.proj_memory[1](memory))  # [P, d]
         if self.update_edge:
             edge = self.norm_edge(edge + self.proj_edge(memory))
-        grid = memory.new_zeros(b * n * n, d).index_copy_(0, pairs.grid, memory)
-        attn = self.multihead_attn(x, grid.view(b, n, n, d), pairs.valid)
+        attn = self.multihead_attn(x, pairs.scatter(memory), pairs.valid)
         x = self.norm2(x + self.dropout2(attn))
         ff = self.linear2(self.dropout(F.relu(self.linear1(x))))
         x = self.norm3(x + self.dropout3(ff))
