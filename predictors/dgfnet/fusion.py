@@ -11,6 +11,11 @@ The reference runs every sample alone on its N_i unpadded tokens. Here a padded 
   query side (``q . W_k m = (W_k^T q) . m``, ``sum a W_v m = W_v sum a m``), so the ``[N, N, d]``
   memories are never projected to keys and values; padded keys get ``-inf`` scores.
 
+* scenes are packed (real tokens first) and fused in a few **size classes** (`size_buckets`:
+  token counts within 15 % of each other share one padded grid), so the attention grid holds
+  few padded pairs; the number of classes depends on the spread of scene sizes, not on the
+  batch size.
+
 The key bias of the attention is never applied (a per-query constant cannot change a softmax
 over keys), which is exact.
 """
@@ -63,6 +68,20 @@ class PairIndex:
         query = grid // n
         key = (grid // (n * n)) * n + grid % n
         return cls(valid, grid, query, key)
+
+
+def size_buckets(counts: torch.Tensor, ratio: float) -> list[torch.Tensor]:
+    """Sample indices grouped into size classes: sorted by ``counts [B]``, a new class starts
+    when a count exceeds ``ratio`` x the smallest of the current class. The number of classes
+    depends on the spread of scene sizes (about log(max / min) / log(ratio)), not on B."""
+    order = torch.argsort(counts, stable=True)
+    sizes = counts[order].tolist()
+    groups, start = [], 0
+    for i in range(1, len(sizes) + 1):
+        if i == len(sizes) or sizes[i] > ratio * max(sizes[start], 1):
+            groups.append(order[start:i])
+            start = i
+    return groups
 
 
 def _linear_norm_relu(c_in: int, c_out: int) -> nn.Sequential:
@@ -199,6 +218,8 @@ class FusionNet(nn.Module):
         self.proj_lane = _linear_norm_relu(d, d)
         self.proj_rpe_scene = _linear_norm_relu(d_rpe_in, d)
         self.fuse_scene = SymmetricFusion(n_layer, n_edge_update, d, n_head, dropout)
+        #: scenes whose token counts lie within this ratio share one fusion bucket
+        self.bucket_ratio = 1.15
 
     def forward(
         self,
@@ -212,9 +233,25 @@ class FusionNet(nn.Module):
         valid = torch.cat([agent_mask, lane_mask], dim=1)
         tokens = torch.cat([self.proj_actor(actors), self.proj_lane(lanes)], dim=1)
         tokens = torch.where(valid[..., None], tokens, torch.zeros((), dtype=tokens.dtype))
-        pairs = PairIndex.from_mask(valid)
-        # rpe[b, c, key, query] -> query-major rows [b, query, key, c], real pairs only
-        rpe_rows = rpe.permute(0, 3, 2, 1).reshape(-1, rpe.shape[1]).index_select(0, pairs.grid)
-        edge = self.proj_rpe_scene(rpe_rows.to(tokens.dtype))
-        out = self.fuse_scene(tokens, edge, pairs)
+        b, n, d = tokens.shape
+        c = rpe.shape[1]
+        # Pack each scene's real tokens first (order kept), so that a bucket of scenes can be
+        # cut to its own largest token count: the N x N attention grid then wastes far fewer
+        # padded pairs than one grid sized for the largest scene of the whole batch.
+        order = torch.argsort((~valid).to(torch.int8), dim=1, stable=True)  # [B, N]
+        packed = tokens.gather(1, order[..., None].expand(b, n, d))
+        packed_valid = valid.gather(1, order)
+        packed_rpe = rpe.gather(2, order[:, None, :, None].expand(b, c, n, n))
+        packed_rpe = packed_rpe.gather(3, order[:, None, None, :].expand(b, c, n, n))
+        counts = valid.sum(dim=1)
+        fused = packed.new_zeros(b, n, d)
+        for idx in size_buckets(counts, self.bucket_ratio):  # a few size classes, not samples
+            m = int(counts[idx].max())
+            v = packed_valid[idx, :m]
+            pairs = PairIndex.from_mask(v)
+            # rpe[b, c, key, query] -> query-major rows [b, query, key, c], real pairs only
+            rows = packed_rpe[idx][:, :, :m, :m].permute(0, 3, 2, 1).reshape(-1, c)
+            edge = self.proj_rpe_scene(rows.index_select(0, pairs.grid).to(tokens.dtype))
+            fused[idx, :m] = self.fuse_scene(packed[idx, :m], edge, pairs)
+        out = torch.zeros_like(fused).scatter(1, order[..., None].expand(b, n, d), fused)
         return out[:, :a]
