@@ -14,6 +14,7 @@ import torch
 from tensordict import TensorDict
 
 from trajbench.forecast import Forecast, Predictor
+from trajbench.metrics.difficulty import last_observed_velocity
 from trajbench.registry import PREDICTORS
 
 
@@ -30,12 +31,6 @@ class ConstantVelocityConfig:
     prior: tuple[float, ...] = (0.35, 0.15, 0.15, 0.15, 0.12, 0.08)
     dt: float = 0.1
     future_steps: int = 30
-
-
-def _at_step(values: torch.Tensor, step: torch.Tensor) -> torch.Tensor:
-    """``values [B, A, T, 2]`` at per-agent ``step [B, A]`` (negative steps read step 0)."""
-    index = step.clamp_min(0)[..., None, None].expand(*step.shape, 1, values.shape[-1])
-    return values.gather(2, index).squeeze(2)
 
 
 class ConstantVelocity(Predictor):
@@ -55,15 +50,11 @@ class ConstantVelocity(Predictor):
         self.register_buffer("yaw", torch.tensor(config.yaw_rates), persistent=False)
 
     def velocity(self, past: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """``[B, A, 2]`` velocity from the last two valid positions of ``past [B, A, T, 2]``."""
-        t = past.shape[2]
-        steps = torch.arange(t, device=past.device).expand_as(mask)
-        last = torch.where(mask, steps, -1).amax(dim=-1)  # [B, A]
-        before = torch.where(mask & (steps < last[..., None]), steps, -1).amax(dim=-1)
-        ok = (last >= 0) & (before >= 0)
-        gap = (last - before).clamp_min(1)[..., None] * self.config.dt
-        delta = (_at_step(past, last) - _at_step(past, before)) / gap
-        return torch.where(ok[..., None], delta, torch.zeros_like(delta))
+        """``[B, A, 2]`` velocity (m/s) from the last two valid steps of ``past [B, A, T, 2]``."""
+        b, a, t, _ = past.shape
+        per_step, _, _, _ = last_observed_velocity(past.reshape(b * a, t, 2),
+                                                   mask.reshape(b * a, t))
+        return per_step.reshape(b, a, 2) / self.config.dt
 
     def forward(self, batch: TensorDict) -> Forecast:
         past, mask = batch["agents", "past"], batch["agents", "past_mask"]

@@ -40,6 +40,26 @@ def endpoint_spread(pred: Tensor) -> Tensor:
     return torch.linalg.vector_norm(end - centre, dim=-1).mean(dim=1)
 
 
+def last_observed_velocity(
+    history: Tensor, history_valid: Tensor
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Per-step velocity from the last two valid steps of ``history [N, H, 2]``.
+
+    Returns ``(velocity [N, 2], last position [N, 2], last index [N], has_last [N])``: the
+    velocity is ``(p_j - p_i) / (j - i)`` for the last two valid steps ``i < j`` (0 with a single
+    valid step); rows without a valid step have ``has_last`` False.
+    """
+    n, h, _ = history.shape
+    steps = torch.arange(h, device=history.device)
+    j, has_j = last_valid_index(history_valid)
+    i, has_i = last_valid_index(history_valid & (steps != j[:, None]))
+    rows = torch.arange(n, device=history.device)
+    p_j, p_i = history[rows, j], history[rows, i]
+    gap = (j - i).clamp_min(1).to(history.dtype)[:, None]
+    vel = torch.where(has_i[:, None], (p_j - p_i) / gap, torch.zeros_like(p_j))
+    return vel, p_j, j, has_j
+
+
 def constant_velocity_extrapolation(
     history: Tensor, horizon: int, history_valid: Tensor | None = None
 ) -> Tensor:
@@ -59,13 +79,7 @@ def constant_velocity_extrapolation(
         history_valid = torch.ones((n, h), dtype=torch.bool, device=history.device)
     if tuple(history_valid.shape) != (n, h):
         raise ValueError(f"history_valid must be [N, H] = {(n, h)}")
-    steps = torch.arange(h, device=history.device)
-    j, has_j = last_valid_index(history_valid)
-    i, has_i = last_valid_index(history_valid & (steps != j[:, None]))
-    rows = torch.arange(n, device=history.device)
-    p_j, p_i = history[rows, j], history[rows, i]
-    gap = (j - i).clamp_min(1).to(dtype)[:, None]
-    vel = torch.where(has_i[:, None], (p_j - p_i) / gap, torch.zeros_like(p_j))
+    vel, p_j, j, has_j = last_observed_velocity(history, history_valid)
     offsets = (h - j)[:, None].to(dtype) + torch.arange(horizon, device=history.device, dtype=dtype)
     out = p_j[:, None] + vel[:, None] * offsets[..., None]
     nan = torch.tensor(float("nan"), dtype=dtype, device=history.device)
