@@ -60,8 +60,3 @@ class DatasetAdapter(abc.ABC):
     def fingerprint_modules(self) -> tuple:
         """Extra modules whose source shapes this adapter's output (for `fingerprint`)."""
         return ()
-
-    def load_split(self, root: Path, split: str):
-        """Yield `Scene`s of a split in file order (errors propagate; see ``preprocess``)."""
-        for path in self.scenario_files(Path(root), split):
-            yield self.load(path, split)
