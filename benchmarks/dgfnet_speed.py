@@ -5,7 +5,9 @@ Usage: ``python benchmarks/dgfnet_speed.py --json OUT.json [--threads 2] [--repe
 Inputs are random but well-formed padded batches (`trajbench.predictors.dgfnet.synthetic`) of
 fixed scene sizes (actors x lane segments): 16 scenes for the batch-16 numbers and one 15x123
 scene for batch 1. A training step is forward, loss, backward and an Adam step. Times are the
-median of ``--repeats`` runs after one warm-up run.
+median of ``--repeats`` runs after one warm-up run (5x as many for the short batch-1 forward).
+``--checkpoint-fusion`` times the model built with ``checkpoint_fusion=True`` (recomputed fusion
+tiles: less training memory, slower); peak RSS is per process, so compare it across runs.
 
 ``--baseline`` also times the same model with its fusion transformer swapped for the reference's
 arithmetic (a Python loop over samples on unpadded tokens, repeated node copies, the 384-wide
@@ -124,10 +126,15 @@ def main(argv: list[str] | None = None) -> dict:
         action="store_true",
         help="also time the reference-style fusion (slow) and report speed-ups",
     )
+    parser.add_argument(
+        "--checkpoint-fusion",
+        action="store_true",
+        help="build the model with checkpoint_fusion=True (less memory in training)",
+    )
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    model = DGFNet(DGFNetConfig())
+    model = DGFNet(DGFNetConfig(checkpoint_fusion=args.checkpoint_fusion))
     b1 = random_batch(SIZE_B1, seed=0)
     b16 = random_batch(SIZES_B16, seed=1)
 
@@ -153,6 +160,7 @@ def main(argv: list[str] | None = None) -> dict:
         {
             "peak_rss_mib": _peak_rss_mib(),
             "threads": args.threads,
+            "checkpoint_fusion": args.checkpoint_fusion,
             "repeats": args.repeats,
             "torch": torch.__version__,
             "machine": platform.machine(),
@@ -176,7 +184,7 @@ def _measure(model: DGFNet, b1, b16, repeats: int, prefix: str) -> dict:
 
         return run
 
-    fwd_b1 = _median_time(forward(b1), repeats)
+    fwd_b1 = _median_time(forward(b1), 5 * repeats)
     fwd_b16 = _median_time(forward(b16), repeats)
 
     model.train()

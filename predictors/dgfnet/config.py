@@ -37,6 +37,9 @@ class DGFNetConfig:
     n_scene_layer: int = 4
     n_edge_update_layers: int = 3
     n_scene_head: int = 8
+    #: recompute the fusion transformer's per-pair activations in backward (about 30 % less
+    #: training memory at batch 16, about 20 % slower; the function is unchanged)
+    checkpoint_fusion: bool = False
     # attention blocks (scene-centric interaction, FFI)
     n_interact: int = 3
     n_head: int = 8

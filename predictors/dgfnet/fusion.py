@@ -1,73 +1,39 @@
 """The agent-centric fusion transformer with edge updates (section 2.2.4), batched.
 
-The reference runs every sample alone on its N_i unpadded tokens. Here a padded batch of
-``N = A + L`` token slots runs at once:
-
-* per-pair tensors (edges, memories) are kept **flat over the real (query, key) pairs only**
-  (``[P, d]``, P = sum_i N_i^2), so padded slots cost no pair work and cannot touch real ones;
-* the memory projection over ``[E_ji; x_i; x_j]`` is split exactly into
-  ``W_e E_ji + (W_q x_i + b) + W_k x_j`` (no 384-wide concatenation);
-* attention over the N memories of each query folds the key and value projections onto the
-  query side (``q . W_k m = (W_k^T q) . m``, ``sum a W_v m = W_v sum a m``), so the ``[N, N, d]``
-  memories are never projected to keys and values; padded keys get ``-inf`` scores.
+The reference runs every sample alone on its N_i unpadded tokens, materialising the
+``[N, N, 384]`` concatenation ``[E_ji; x_i; x_j]`` in every layer. Here:
 
 * scenes are packed (real tokens first) and fused in a few **size classes** (`size_buckets`:
-  token counts within 15 % of each other share one padded grid), so the attention grid holds
-  few padded pairs; the number of classes depends on the spread of scene sizes, not on the
-  batch size.
+  token counts within ``bucket_ratio`` of each other share one padded ``[S, m, m, d]`` pair grid,
+  about 7 % padded pairs on the benchmark scenes); the number of classes depends on the spread
+  of scene sizes, not on the batch size;
+* the memory projection over ``[E_ji; x_i; x_j]`` is split exactly into
+  ``W_e E_ji + (W_q x_i + b) + W_k x_j``: one ``d x d`` product per pair plus two per-token terms
+  broadcast over the grid (no 384-wide concatenation, no gathers);
+* attention over the m memories of each query folds the key and value projections onto the
+  query side (``q . W_k m = (W_k^T q) . m``, ``sum a W_v m = W_v sum a m``), so the memories are
+  never projected to keys and values; padded keys get ``-inf`` scores;
+* all per-pair work (memory, edge update, attention) runs on **query tiles** of about
+  ``tile_rows`` pairs (`query_tiles`), so each tile's ``[S, c, m, d]`` tensors stay in the CPU
+  cache instead of streaming the whole grid through memory once per elementwise op. Edges live
+  as a list of tiles from layer to layer. The loop is over fixed-size blocks of work (like the
+  blocking of a matrix product), not over samples.
 
-The key bias of the attention is never applied (a per-query constant cannot change a softmax
-over keys), which is exact.
+Padded pairs hold finite values (padded RPE entries and tokens are zeroed) and are never read by
+real ones: a pair only touches itself in the edge update, and padded keys have zero attention
+weight, so forward values and gradients of real tokens are exact. The key bias of the attention
+is never applied (a per-query constant cannot change a softmax over keys), which is exact.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.utils.checkpoint import checkpoint
 
-
-@dataclass
-class PairIndex:
-    """Real (query i, key j) pairs of a padded token batch ``[B, N]``.
-
-    ``grid`` indexes the flattened query-major grid ``[B, N(query), N(key)]``; ``query`` and
-    ``key`` index the flattened tokens ``[B * N]``.
-    """
-
-    valid: torch.Tensor
-    grid: torch.Tensor
-    query: torch.Tensor
-    key: torch.Tensor
-    _scratch: torch.Tensor | None = None
-
-    def scatter(self, values: torch.Tensor) -> torch.Tensor:
-        """Pair rows ``[P, d]`` into the zero-padded query-major grid ``[B, N, N, d]``.
-
-        Without autograd the grid is allocated and zeroed once and reused by every layer (only
-        real pairs are ever written, so padded cells stay zero); with autograd each call gets a
-        fresh grid, since backward needs every layer's.
-        """
-        b, n = self.valid.shape
-        d = values.shape[-1]
-        if torch.is_grad_enabled():
-            grid = values.new_zeros(b * n * n, d).index_copy_(0, self.grid, values)
-        else:
-            if self._scratch is None or self._scratch.shape[-1] != d:
-                self._scratch = values.new_zeros(b * n * n, d)
-            grid = self._scratch.index_copy_(0, self.grid, values)
-        return grid.view(b, n, n, d)
-
-    @classmethod
-    def from_mask(cls, valid: torch.Tensor) -> PairIndex:
-        b, n = valid.shape
-        pairs = valid[:, :, None] & valid[:, None, :]
-        grid = pairs.reshape(-1).nonzero().squeeze(1)
-        query = grid // n
-        key = (grid // (n * n)) * n + grid % n
-        return cls(valid, grid, query, key)
+#: Pairs per tile: [tile_rows, 128] fp32 is 4 MiB, which keeps a tile's working set in cache.
+TILE_ROWS = 8192
 
 
 def size_buckets(counts: torch.Tensor, ratio: float) -> list[torch.Tensor]:
@@ -84,15 +50,24 @@ def size_buckets(counts: torch.Tensor, ratio: float) -> list[torch.Tensor]:
     return groups
 
 
+def query_tiles(n_scene: int, n_token: int, tile_rows: int = TILE_ROWS) -> list[slice]:
+    """Query ranges of a ``[n_scene, n_token (query), n_token (key)]`` pair grid, each covering
+    about ``tile_rows`` pairs (at least one query)."""
+    step = max(1, tile_rows // max(1, n_scene * n_token))
+    return [slice(q, min(q + step, n_token)) for q in range(0, n_token, step)]
+
+
 def _linear_norm_relu(c_in: int, c_out: int) -> nn.Sequential:
     # in-place ReLU on the LayerNorm output is autograd-safe (LayerNorm's backward does not need
-    # its output) and saves one [pairs, d] allocation per block
+    # its output) and saves one pair-sized allocation per block
     return nn.Sequential(nn.Linear(c_in, c_out), nn.LayerNorm(c_out), nn.ReLU(inplace=True))
 
 
 class MemoryAttention(nn.Module):
-    """Each token (a length-1 query) attends over its own N memories ``[B, N, N, d]``.
+    """Each token (a length-1 query) attends over its own m memories.
 
+    Used in three steps so that the memories can be visited tile by tile: `query_memory` (per
+    token), `attend` (per query tile, over ``[S, c, m, d]`` memories) and `project` (per token).
     Parameters are named like ``torch.nn.MultiheadAttention`` (``in_proj_weight``,
     ``in_proj_bias``, ``out_proj``) so that reference weights import unchanged.
     """
@@ -107,26 +82,36 @@ class MemoryAttention(nn.Module):
         nn.init.xavier_uniform_(self.in_proj_weight)
         nn.init.zeros_(self.out_proj.bias)
 
-    def forward(
-        self, x: torch.Tensor, memory: torch.Tensor, key_mask: torch.Tensor
-    ) -> torch.Tensor:
-        b, n, d = x.shape
+    def query_memory(self, x: torch.Tensor) -> torch.Tensor:
+        """``x [S, m, d]`` → per-head queries mapped into memory space ``[S, m, H, d]``."""
+        s, m, d = x.shape
         h = self.n_head
         dh = d // h
-        w_q, w_k, w_v = self.in_proj_weight.chunk(3, dim=0)
-        b_q, _, b_v = self.in_proj_bias.chunk(3, dim=0)
-        q = F.linear(x, w_q, b_q).view(b, n, h, dh) * dh**-0.5
-        q_mem = torch.einsum("bnhe,hec->bnhc", q, w_k.view(h, dh, d))  # [B, N, H, d]
-        scores = torch.matmul(q_mem, memory.transpose(-1, -2))  # [B, N, H, N_key]
-        scores = scores.masked_fill(~key_mask[:, None, None, :], float("-inf"))
+        w_q, w_k, _ = self.in_proj_weight.chunk(3, dim=0)
+        b_q = self.in_proj_bias[:d]
+        q = F.linear(x, w_q, b_q).view(s, m, h, dh) * dh**-0.5
+        return torch.einsum("smhe,hec->smhc", q, w_k.view(h, dh, d))
+
+    def attend(
+        self, q_mem: torch.Tensor, memory: torch.Tensor, key_bias: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """One query tile: ``q_mem [S, c, H, d]``, ``memory [S, c, m, d]``, additive
+        ``key_bias [S, 1, 1, m]`` (0 or -inf) → memory-space context ``[S, c, H, d]`` and, when
+        dropout is active, the kept attention mass ``[S, c, H, 1]`` (else None)."""
+        scores = torch.matmul(q_mem, memory.transpose(-1, -2)) + key_bias  # [S, c, H, m]
         probs = self.dropout(torch.softmax(scores, dim=-1))
-        context = torch.matmul(probs, memory)  # [B, N, H, d]
-        out = torch.einsum("bnhc,hec->bnhe", context, w_v.view(h, dh, d))
-        if self.training and self.dropout.p > 0:
-            out = out + b_v.view(h, dh) * probs.sum(dim=-1, keepdim=True)
-        else:
-            out = out + b_v.view(h, dh)
-        return self.out_proj(out.reshape(b, n, d))
+        mass = probs.sum(dim=-1, keepdim=True) if self.training and self.dropout.p > 0 else None
+        return torch.matmul(probs, memory), mass
+
+    def project(self, context: torch.Tensor, mass: torch.Tensor | None) -> torch.Tensor:
+        """Memory-space context ``[S, m, H, d]`` → attention output ``[S, m, d]``."""
+        s, m, h, d = context.shape
+        dh = d // h
+        w_v = self.in_proj_weight[2 * d :]
+        b_v = self.in_proj_bias[2 * d :].view(h, dh)
+        out = torch.einsum("smhc,hec->smhe", context, w_v.view(h, dh, d))
+        out = out + (b_v if mass is None else b_v * mass)
+        return self.out_proj(out.reshape(s, m, d))
 
 
 class FusionLayer(nn.Module):
@@ -150,28 +135,64 @@ class FusionLayer(nn.Module):
         self.dropout = nn.Dropout(dropout)
         self.dropout2 = nn.Dropout(dropout)
         self.dropout3 = nn.Dropout(dropout)
+        #: recompute each tile's pair work in backward instead of keeping its activations
+        self.checkpoint_tiles = False
 
     def forward(
-        self, x: torch.Tensor, edge: torch.Tensor, pairs: PairIndex
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        b, n, d = x.shape
+        self,
+        x: torch.Tensor,
+        edges: list[torch.Tensor],
+        key_bias: torch.Tensor,
+        tiles: list[slice],
+    ) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        """``x [S, m, d]`` tokens; ``edges`` one ``[S, c, m, d]`` tensor per query tile (entry
+        ``[s, query, key]``); ``key_bias [S, 1, 1, m]``. Returns the new tokens and edges."""
+        d = x.shape[-1]
         lin = self.proj_memory[0]
         w_e, w_q, w_k = lin.weight.split(d, dim=1)
-        flat = x.reshape(b * n, d)
-        node_q = F.linear(flat, w_q, lin.bias)
-        node_k = F.linear(flat, w_k)
-        # W_e E_ji + (W_q x_i + b) + W_k x_j, accumulated in place on the [P, d] product
-        memory = torch.mm(edge, w_e.t())
-        memory += node_q.index_select(0, pairs.query)
-        memory += node_k.index_select(0, pairs.key)
-        memory = self.proj_memory[2](self.proj_memory[1](memory))  # [P, d]
-        if self.update_edge:
-            edge = self.norm_edge(edge + self.proj_edge(memory))
-        attn = self.multihead_attn(x, pairs.scatter(memory), pairs.valid)
-        x = self.norm2(x + self.dropout2(attn))
+        node_q = F.linear(x, w_q, lin.bias)[:, :, None]  # [S, m, 1, d]
+        node_k = F.linear(x, w_k)[:, None]  # [S, 1, m, d]
+        attn = self.multihead_attn
+        q_mem = attn.query_memory(x)
+        contexts, masses, new_edges = [], [], []
+        recompute = self.checkpoint_tiles and torch.is_grad_enabled()
+        for tile, edge in zip(tiles, edges, strict=True):
+            args = (edge, node_q[:, tile], node_k, q_mem[:, tile], key_bias, w_e)
+            if recompute:
+                new_edge, context, mass = checkpoint(self._tile, *args, use_reentrant=False)
+            else:
+                new_edge, context, mass = self._tile(*args)
+            new_edges.append(new_edge)
+            contexts.append(context)
+            masses.append(mass)
+        mass = None if masses[0] is None else torch.cat(masses, dim=1)
+        out = attn.project(torch.cat(contexts, dim=1), mass)
+        x = self.norm2(x + self.dropout2(out))
         ff = self.linear2(self.dropout(F.relu(self.linear1(x))))
         x = self.norm3(x + self.dropout3(ff))
-        return x, edge
+        return x, new_edges
+
+    def _tile(
+        self,
+        edge: torch.Tensor,
+        node_q: torch.Tensor,
+        node_k: torch.Tensor,
+        q_mem: torch.Tensor,
+        key_bias: torch.Tensor,
+        w_e: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """Pair work of one query tile: ``edge [S, c, m, d]``, ``node_q [S, c, 1, d]``,
+        ``node_k [S, 1, m, d]``, ``q_mem [S, c, H, d]`` → (updated edge or the same edge,
+        context ``[S, c, H, d]``, attention mass or None)."""
+        # W_e E_ji + (W_q x_i + b) + W_k x_j, accumulated in place on the product
+        memory = torch.matmul(edge, w_e.t())
+        memory += node_q
+        memory += node_k
+        memory = self.proj_memory[2](self.proj_memory[1](memory))
+        if self.update_edge:
+            edge = self.norm_edge(edge + self.proj_edge(memory))
+        context, mass = self.multihead_attn.attend(q_mem, memory, key_bias)
+        return edge, context, mass
 
 
 class SymmetricFusion(nn.Module):
@@ -190,9 +211,15 @@ class SymmetricFusion(nn.Module):
             FusionLayer(d, n_head, dropout, update_edge=i < n_edge_update) for i in range(n_layer)
         )
 
-    def forward(self, x: torch.Tensor, edge: torch.Tensor, pairs: PairIndex) -> torch.Tensor:
+    def forward(
+        self,
+        x: torch.Tensor,
+        edges: list[torch.Tensor],
+        key_bias: torch.Tensor,
+        tiles: list[slice],
+    ) -> torch.Tensor:
         for layer in self.fusion:
-            x, edge = layer(x, edge, pairs)
+            x, edges = layer(x, edges, key_bias, tiles)
         return x
 
 
@@ -220,6 +247,8 @@ class FusionNet(nn.Module):
         self.fuse_scene = SymmetricFusion(n_layer, n_edge_update, d, n_head, dropout)
         #: scenes whose token counts lie within this ratio share one fusion bucket
         self.bucket_ratio = 1.15
+        #: pairs per query tile (see `query_tiles`)
+        self.tile_rows = TILE_ROWS
 
     def forward(
         self,
@@ -232,26 +261,30 @@ class FusionNet(nn.Module):
         a = actors.shape[1]
         valid = torch.cat([agent_mask, lane_mask], dim=1)
         tokens = torch.cat([self.proj_actor(actors), self.proj_lane(lanes)], dim=1)
-        tokens = torch.where(valid[..., None], tokens, torch.zeros((), dtype=tokens.dtype))
+        zero = torch.zeros((), dtype=tokens.dtype)
+        tokens = torch.where(valid[..., None], tokens, zero)
         b, n, d = tokens.shape
         c = rpe.shape[1]
         # Pack each scene's real tokens first (order kept), so that a bucket of scenes can be
-        # cut to its own largest token count: the N x N attention grid then wastes far fewer
-        # padded pairs than one grid sized for the largest scene of the whole batch.
+        # cut to its own largest token count.
         order = torch.argsort((~valid).to(torch.int8), dim=1, stable=True)  # [B, N]
         packed = tokens.gather(1, order[..., None].expand(b, n, d))
         packed_valid = valid.gather(1, order)
-        packed_rpe = rpe.gather(2, order[:, None, :, None].expand(b, c, n, n))
-        packed_rpe = packed_rpe.gather(3, order[:, None, None, :].expand(b, c, n, n))
         counts = valid.sum(dim=1)
         fused = packed.new_zeros(b, n, d)
         for idx in size_buckets(counts, self.bucket_ratio):  # a few size classes, not samples
             m = int(counts[idx].max())
-            v = packed_valid[idx, :m]
-            pairs = PairIndex.from_mask(v)
-            # rpe[b, c, key, query] -> query-major rows [b, query, key, c], real pairs only
-            rows = packed_rpe[idx][:, :, :m, :m].permute(0, 3, 2, 1).reshape(-1, c)
-            edge = self.proj_rpe_scene(rows.index_select(0, pairs.grid).to(tokens.dtype))
-            fused[idx, :m] = self.fuse_scene(packed[idx, :m], edge, pairs)
+            v = packed_valid[idx, :m]  # [S, m]
+            o = order[idx, :m]
+            s = len(idx)
+            # rpe[b, c, key, query] -> query-major grid [S, query, key, c] of this bucket
+            grid = rpe[idx].gather(2, o[:, None, :, None].expand(s, c, m, rpe.shape[3]))
+            grid = grid.gather(3, o[:, None, None, :].expand(s, c, m, m)).permute(0, 3, 2, 1)
+            pair = v[:, :, None, None] & v[:, None, :, None]
+            grid = torch.where(pair, grid.to(tokens.dtype), zero)
+            tiles = query_tiles(s, m, self.tile_rows)
+            edges = [self.proj_rpe_scene(grid[:, t]) for t in tiles]
+            key_bias = torch.zeros(v.shape, dtype=tokens.dtype).masked_fill(~v, float("-inf"))
+            fused[idx, :m] = self.fuse_scene(packed[idx, :m], edges, key_bias[:, None, None], tiles)
         out = torch.zeros_like(fused).scatter(1, order[..., None].expand(b, n, d), fused)
         return out[:, :a]

@@ -6,7 +6,8 @@ future encoder (F̂); FFI: Â attends F̂, then M̂ (Ô); final decoder on ``[Ô
 
 Everything is batched over samples with masks: encoders run on the real rows only and are
 scattered into zero-padded ``[B, A, d]`` / ``[B, L, d]`` slots; attention masks exclude padded
-keys; the fusion transformer works on real token pairs only (`fusion.PairIndex`).
+keys; the fusion transformer works on size classes of packed scenes in cache-sized query tiles
+(`trajbench.predictors.dgfnet.fusion`).
 """
 
 from __future__ import annotations
@@ -68,6 +69,8 @@ class DGFNet(Predictor):
                 cfg.n_scene_head,
                 cfg.dropout,
             )
+            for layer in self.ac_am_fusion.fuse_scene.fusion:
+                layer.checkpoint_tiles = cfg.checkpoint_fusion
         if cfg.scene_branch:
             self.actor_net_sc = ActorEncoder(cfg.in_actor, d, cfg.n_fpn_scale, cfg.num_groups)
             self.lane_net_sc = MapEncoder(cfg.in_lane_sc, d)

@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from trajbench.predictors.dgfnet import DGFNetConfig
+from trajbench.predictors.dgfnet.fusion import query_tiles
 from trajbench.predictors.dgfnet.synthetic import random_batch
 from trajbench.registry import PREDICTORS
 
@@ -89,3 +90,57 @@ def test_invalid_switches_rejected():
         DGFNetConfig(agent_branch=False, scene_branch=False)
     with pytest.raises(ValueError):
         DGFNetConfig(agent_branch=False)  # ffi/sff need both branches
+
+
+def test_query_tiles_cover_every_query_once():
+    tiles = query_tiles(3, 50, tile_rows=400)
+    assert [(t.start, t.stop) for t in tiles[:2]] == [(0, 2), (2, 4)]
+    covered = torch.cat([torch.arange(50)[t] for t in tiles])
+    assert torch.equal(covered, torch.arange(50))
+    assert len(query_tiles(1, 7, tile_rows=1)) == 7  # at least one query per tile
+    assert len(query_tiles(2, 7, tile_rows=10**6)) == 1
+
+
+def _fusion_run(model, batch, seed):
+    torch.manual_seed(seed)
+    model.zero_grad()
+    out = model(batch)
+    model.loss(out, batch)["loss"].backward()
+    grads = {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
+    return out.trajs.detach(), grads
+
+
+def _assert_same(run, ref):
+    torch.testing.assert_close(run[0], ref[0], atol=1e-5, rtol=0)
+    assert run[1].keys() == ref[1].keys()
+    for name, grad in run[1].items():
+        torch.testing.assert_close(grad, ref[1][name], atol=1e-5, rtol=1e-4, msg=name)
+
+
+def test_query_tiling_does_not_change_the_function():
+    """One query per tile gives the outputs and gradients of one tile per size class."""
+    torch.manual_seed(0)
+    model = PREDICTORS.get("dgfnet").build().eval()
+    batch = random_batch([(3, 9), (4, 7), (2, 12)], seed=4)
+    model.ac_am_fusion.tile_rows = 10**6
+    ref = _fusion_run(model, batch, seed=5)
+    model.ac_am_fusion.tile_rows = 1
+    _assert_same(_fusion_run(model, batch, seed=5), ref)
+
+
+def test_checkpointed_tiles_give_the_same_gradients():
+    """Recomputing tiles in backward replays the same dropout masks: same outputs, same grads."""
+    torch.manual_seed(0)
+    model = PREDICTORS.get("dgfnet").build().train()
+    batch = random_batch([(3, 9), (4, 7), (2, 12)], seed=4)
+    model.ac_am_fusion.tile_rows = 40
+    ref = _fusion_run(model, batch, seed=5)
+    for layer in model.ac_am_fusion.fuse_scene.fusion:
+        layer.checkpoint_tiles = True
+    _assert_same(_fusion_run(model, batch, seed=5), ref)
+
+
+def test_checkpoint_fusion_switch_reaches_every_layer():
+    model = PREDICTORS.get("dgfnet").build(DGFNetConfig(checkpoint_fusion=True))
+    assert all(layer.checkpoint_tiles for layer in model.ac_am_fusion.fuse_scene.fusion)
+    assert model.num_parameters() == COUNTS["dgfnet"]
