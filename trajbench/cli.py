@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import sys
 import time
@@ -10,6 +11,9 @@ from pathlib import Path
 
 from trajbench.adapter import DatasetConfigError
 from trajbench.registry import DATASETS, PREDICTORS
+
+#: modules that add subcommands: each has ``register(subparsers)`` (imports kept lazy inside)
+COMMAND_MODULES: tuple[str, ...] = ()
 
 EPILOG = """\
 typical session:
@@ -314,6 +318,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=2)
     p.set_defaults(func=cmd_quickstart)
+    for module in COMMAND_MODULES:
+        importlib.import_module(module).register(sub)
     return parser
 
 
