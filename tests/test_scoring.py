@@ -1,0 +1,415 @@
+"""Ground truth, scores of prediction stores (AV1 / AV2 / AV2 multi-world) and store ensembles."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from trajbench.adapter import DatasetAdapter
+from trajbench.batch import SceneDataset, collate_scenes
+from trajbench.datasets.synthetic import generate
+from trajbench.datasets.synthetic_source import SyntheticAdapter
+from trajbench.forecast import forecast_to_city
+from trajbench.metrics import displacement_metrics, hardest_subsets, world_metrics
+from trajbench.predictions import PredictionStore, Provenance
+from trajbench.preprocess import preprocess
+from trajbench.registry import PREDICTORS
+from trajbench.scene import SceneError, TrackCategory
+from trajbench.scoring import ensemble_stores, load_ground_truth, score_store
+
+K = 6
+
+
+# --- fixtures ----------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def synth_root(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("synth") / "raw"
+    generate("av1", root, 6, seed=11, split="val", progress=False)
+    return root
+
+
+@pytest.fixture(scope="module")
+def synth_gt(synth_root):
+    return load_ground_truth(SyntheticAdapter(), synth_root, "val", tracks="all", progress=False)
+
+
+@pytest.fixture(scope="module")
+def av2_gt(av2_root):
+    from trajbench.datasets.argoverse2 import Av2Adapter
+
+    gt, failures = load_ground_truth(Av2Adapter(), av2_root, "val", tracks="scored",
+                                     progress=False)
+    assert failures == []
+    return gt
+
+
+def _oracle_store(gt, seed: int = 0, offset: float = 5.0, dataset: str = "av2",
+                  **prov) -> PredictionStore:
+    """Mode 0 = the truth (most probable), modes 1.. = the truth shifted by >= `offset` m."""
+    rng = np.random.default_rng(seed)
+    r = len(gt)
+    angle = rng.uniform(0, 2 * np.pi, size=(r, K - 1))
+    radius = offset + rng.uniform(0, 3, size=(r, K - 1))
+    shift = np.zeros((r, K, 1, 2))
+    shift[:, 1:, 0] = np.stack([np.cos(angle), np.sin(angle)], -1) * radius[..., None]
+    trajs = gt.future[:, None] + shift
+    probs = rng.dirichlet(np.ones(K), r)
+    probs[:, 0] += 1.0
+    probs /= probs.sum(1, keepdims=True)
+    return PredictionStore(gt.scenario_ids, gt.track_ids, gt.categories, trajs, probs,
+                           Provenance(dataset, "val", "oracle", **prov))
+
+
+def _noisy_store(gt, seed: int, scale: float = 2.0) -> PredictionStore:
+    rng = np.random.default_rng(seed)
+    r, t = gt.future.shape[:2]
+    drift = rng.normal(size=(r, K, 1, 2)) * scale * np.linspace(0, 1, t)[None, None, :, None]
+    trajs = gt.future[:, None] + drift + rng.normal(size=(r, K, t, 2)) * 0.1
+    probs = rng.dirichlet(np.ones(K), r)
+    return PredictionStore(gt.scenario_ids, gt.track_ids, gt.categories, trajs, probs,
+                           Provenance("av2", "val", f"noisy{seed}", run_id=str(seed)))
+
+
+# --- ground truth ----------------------------------------------------------------------------
+
+
+def test_ground_truth_from_synthetic(synth_root, synth_gt):
+    gt, failures = synth_gt
+    assert failures == []
+    assert gt.future.shape[1:] == (30, 2) and gt.history.shape[1:] == (20, 2)
+    assert gt.scenarios().tolist() == sorted(str(i) for i in range(1, 7))
+    assert (gt.categories == TrackCategory.FOCAL).sum() == 6
+    adapter = SyntheticAdapter()
+    scene = adapter.load(adapter.scenario_files(synth_root, "val")[0], "val")
+    rows = np.flatnonzero(gt.scenario_ids == scene.meta.scenario_id)
+    assert gt.track_ids[rows].tolist() == list(scene.tracks.ids)  # the scene's track order
+    np.testing.assert_array_equal(gt.future[rows], scene.tracks.positions[:, 20:])
+    np.testing.assert_array_equal(gt.valid[rows], scene.tracks.valid[:, 20:])
+    assert gt.cities[scene.meta.scenario_id] == scene.meta.city
+    focal = rows[scene.focal_index]
+    np.testing.assert_array_equal(gt.observed_last[focal], scene.tracks.positions[
+        scene.focal_index, 19])
+
+    sub, _ = load_ground_truth(adapter, synth_root, "val", scenario_ids=["2", "5"],
+                               tracks="focal", progress=False)
+    assert sub.scenario_ids.tolist() == ["2", "5"]
+    assert (sub.categories == TrackCategory.FOCAL).all()
+
+
+class _FlakyAdapter(DatasetAdapter):
+    """Synthetic data where one file raises SceneError and another an unexpected error."""
+
+    name = "flaky"
+    observed_steps, future_steps = 20, 30
+
+    def __init__(self) -> None:
+        self.inner = SyntheticAdapter()
+
+    def scenario_files(self, root, split):
+        return self.inner.scenario_files(root, split)
+
+    def load(self, path, split):
+        if path.stem == "2":
+            raise SceneError(path, "missing focal track")
+        if path.stem == "4":
+            raise KeyError("TIMESTAMP")
+        return self.inner.load(path, split)
+
+
+def test_failed_scenarios_are_reported_and_skipped(synth_root):
+    gt, failures = load_ground_truth(_FlakyAdapter(), synth_root, "val", progress=False)
+    assert gt.scenarios().tolist() == ["1", "3", "5", "6"]
+    assert [Path(f["source"]).stem for f in failures] == ["2", "4"]
+    assert failures[0]["reason"] == "missing focal track"
+    assert failures[1]["reason"].startswith("unexpected KeyError")
+
+
+def test_ground_truth_from_real_av2(av2_root, av2_gt):
+    gt = av2_gt
+    assert len(gt.scenarios()) == 19 and gt.num_steps == 60
+    assert (gt.categories == TrackCategory.FOCAL).sum() == 19
+    assert (gt.categories >= TrackCategory.SCORED).all()
+    assert gt.valid.all()  # AV2 focal / scored tracks cover the whole window
+    assert len(set(gt.cities.values())) == 6
+
+
+def test_test_split_is_a_clear_error(av2_root):
+    from trajbench.datasets.argoverse2 import Av2Adapter
+
+    with pytest.raises(ValueError, match="no future steps"):
+        load_ground_truth(Av2Adapter(), av2_root, "test", progress=False)
+
+
+# --- scores ----------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("protocol", ["av1", "av2"])
+def test_oracle_store_scores_zero(av2_gt, protocol):
+    store = _oracle_store(av2_gt)
+    res = score_store(store, av2_gt, protocol)
+    m = res["metrics"]
+    assert res["num_scenarios"] == m["n"] == 19
+    for key in ("min_fde_k6", "min_ade_k6", "miss_k6", "min_fde_k1", "min_ade_k1", "miss_k1"):
+        assert m[key] == 0.0, key
+    focal = store.focal()
+    p0 = focal.probs[:, 0]
+    assert m["brier_min_fde_k6"] == pytest.approx(np.mean((1 - p0) ** 2), abs=1e-15)
+    expected_k1 = 0.0 if protocol == "av1" else np.mean((1 - p0) ** 2)  # renormalised to 1
+    assert m["brier_min_fde_k1"] == pytest.approx(expected_k1, abs=1e-15)
+    assert res["missing"] == {"scenarios": [], "tracks": 0, "scenarios_dropped": [],
+                              "not_in_ground_truth": []}
+    assert sum(c["n"] for c in res["breakdowns"]["city"].values()) == 19
+    json.loads(json.dumps(res))  # JSON-able
+
+
+def test_score_equals_metric_core(av2_gt):
+    store = _noisy_store(av2_gt, seed=3)
+    res = score_store(store, av2_gt, "av1", groups=())
+    focal = store.focal()
+    gt_rows = np.flatnonzero(av2_gt.categories == TrackCategory.FOCAL)
+    direct = displacement_metrics(torch.from_numpy(focal.trajs),
+                                  torch.from_numpy(av2_gt.future[gt_rows]),
+                                  torch.from_numpy(focal.probs), k=(6, 1), renormalize=True)
+    per = res["per_scenario"]
+    assert per["scenario_ids"] == focal.scenario_ids.tolist()
+    for name, values in direct.items():
+        np.testing.assert_array_equal(per[name], values.numpy())
+        assert res["metrics"][name] == pytest.approx(float(values.mean()), rel=1e-14)
+    assert res["breakdowns"] == {}
+
+
+def test_av2_single_agent_matches_av2_api(av2_gt):
+    from av2.datasets.motion_forecasting.eval import metrics as av2m
+
+    store = _noisy_store(av2_gt, seed=5)
+    res = score_store(store, av2_gt, "av2")
+    focal = store.focal()
+    gt_rows = np.flatnonzero(av2_gt.categories == TrackCategory.FOCAL)
+    expect: dict[str, list[float]] = {key: [] for key in (
+        "min_fde_k6", "min_ade_k6", "brier_min_fde_k6", "miss_k6", "min_fde_k1",
+        "brier_min_fde_k1")}
+    for pred, prob, gt in zip(focal.trajs, focal.probs, av2_gt.future[gt_rows], strict=True):
+        fde = av2m.compute_fde(pred, gt)
+        ade = av2m.compute_ade(pred, gt)
+        brier = av2m.compute_brier_fde(pred, gt, prob)
+        best = int(np.argmin(fde))
+        top = int(np.argmax(prob))
+        expect["min_fde_k6"].append(fde[best])
+        expect["min_ade_k6"].append(ade[best])
+        expect["brier_min_fde_k6"].append(brier[best])
+        expect["miss_k6"].append(float(av2m.compute_is_missed_prediction(pred, gt)[best]))
+        expect["min_fde_k1"].append(fde[top])
+        expect["brier_min_fde_k1"].append(brier[top])
+    for key, values in expect.items():
+        np.testing.assert_allclose(res["per_scenario"][key], values, rtol=1e-12, atol=1e-12)
+        assert res["metrics"][key] == pytest.approx(np.mean(values), rel=1e-12)
+
+
+def test_multi_world_matches_av2_api(av2_gt):
+    from av2.datasets.motion_forecasting.eval import metrics as av2m
+
+    store = _noisy_store(av2_gt, seed=7)
+    res = score_store(store, av2_gt, "av2_multi", k=(6,))
+    per = res["per_scenario"]
+    assert per["scenario_ids"] == av2_gt.scenarios().tolist()
+    for i, sid in enumerate(per["scenario_ids"]):
+        rows = np.flatnonzero(store.scenario_ids == sid)
+        pred, gt = store.trajs[rows], av2_gt.future[np.flatnonzero(av2_gt.scenario_ids == sid)]
+        prob = store.probs[rows[store.categories[rows] == TrackCategory.FOCAL][0]]
+        world_fde = av2m.compute_world_fde(pred, gt)
+        best = int(np.argmin(world_fde))
+        assert per["best_world_k6"][i] == best
+        assert per["avg_min_fde_k6"][i] == pytest.approx(world_fde[best], rel=1e-12)
+        assert per["avg_min_ade_k6"][i] == pytest.approx(
+            av2m.compute_world_ade(pred, gt)[best], rel=1e-12)
+        assert per["actor_mr_k6"][i] == pytest.approx(
+            av2m.compute_world_misses(pred, gt).mean(0)[best])
+        assert per["avg_brier_min_fde_k6"][i] == pytest.approx(
+            av2m.compute_world_brier_fde(pred, gt, prob)[best], rel=1e-12)
+        assert per["num_scored"][i] == len(rows)
+    assert res["metrics"]["n"] == 19
+    pooled = np.sum(np.array(per["actor_mr_k6"]) * per["num_scored"]) / sum(per["num_scored"])
+    assert res["metrics"]["actor_mr_pooled_k6"] == pytest.approx(pooled, rel=1e-12)
+
+    oracle = score_store(_oracle_store(av2_gt), av2_gt, "av2_multi")["metrics"]
+    assert oracle["avg_min_fde_k6"] == 0.0 and oracle["actor_mr_k6"] == 0.0
+    assert oracle["avg_min_fde_k1"] == 0.0  # mode 0 is the most probable world
+
+
+def test_world_budget_keeps_the_most_probable_worlds(av2_gt):
+    store = _noisy_store(av2_gt, seed=9)
+    res = score_store(store, av2_gt, "av2_multi", k=(2,), groups=())
+    pad = store.padded(av2_gt.scenarios())
+    focal_rows = pad.rows[pad.categories == TrackCategory.FOCAL]
+    world_p = torch.from_numpy(store.probs[focal_rows])
+    top = torch.sort(world_p, dim=1, descending=True, stable=True).indices[:, :2]
+    gt_pad = av2_gt.future[pad.rows.clip(0)]  # the ground truth has the store's row order
+    pred = torch.from_numpy(pad.trajs).gather(2, top[:, None, :, None, None].expand(
+        -1, pad.trajs.shape[1], 2, 60, 2))
+    direct = world_metrics(pred, torch.from_numpy(gt_pad), world_p.gather(1, top),
+                           torch.from_numpy(pad.mask))
+    np.testing.assert_array_equal(res["per_scenario"]["avg_brier_min_fde_k2"],
+                                  direct["avg_brier_min_fde"].numpy())
+
+
+def test_missing_predictions(av2_gt):
+    store = _oracle_store(av2_gt)
+    gone = store.scenarios()[:2]
+    keep = ~((store.categories == TrackCategory.FOCAL) & np.isin(store.scenario_ids, gone))
+    partial = store.take(keep)
+    with pytest.raises(ValueError, match=r"2 track\(s\) to score \(focal\) have no prediction"):
+        score_store(partial, av2_gt, "av1")
+    res = score_store(partial, av2_gt, "av1", allow_missing=True)
+    assert res["num_scenarios"] == 17
+    assert res["missing"]["scenarios"] == gone.tolist() and res["missing"]["tracks"] == 2
+    assert res["missing"]["scenarios_dropped"] == gone.tolist()
+    assert len(res["per_scenario"]["scenario_ids"]) == 17
+    with pytest.raises(ValueError, match="no prediction"):
+        score_store(partial, av2_gt, "av2_multi")
+    multi = score_store(partial, av2_gt, "av2_multi", allow_missing=True)
+    assert multi["num_scenarios"] == 17 and multi["missing"]["scenarios_dropped"] == gone.tolist()
+
+    fewer = av2_gt.take(~np.isin(av2_gt.scenario_ids, gone))
+    res = score_store(store, fewer, "av2")
+    assert res["missing"]["not_in_ground_truth"] == gone.tolist()
+    assert res["num_scenarios"] == 17
+    with pytest.raises(ValueError, match="protocol"):
+        score_store(store, av2_gt, "av3")
+
+
+def test_end_to_end_synthetic_constant_velocity(synth_root, synth_gt, tmp_path):
+    adapter = SyntheticAdapter()
+    report = preprocess(adapter, synth_root, "val", tmp_path / "cache", progress=False)
+    dataset = SceneDataset(report.cache_dir, mirror_mode="fixed", mirror_prob=0.5, seed=1)
+    batch = collate_scenes([dataset[i] for i in range(len(dataset))])
+    assert batch["scene", "mirrored"].any()  # the un-mirroring is part of the path
+    model = PREDICTORS.get("constant_velocity").build()
+    with torch.no_grad():
+        forecast = model(batch)
+    city = forecast_to_city(forecast, batch)
+    store = PredictionStore.from_batch(city, forecast.probs, batch["agents", "mask"],
+                                       batch["agents", "category"], batch["meta"],
+                                       Provenance("synthetic", "val", "constant_velocity"))
+    store = PredictionStore.read(store.write(tmp_path / "cv.parquet"))
+    assert len(store) == int(batch["agents", "mask"].sum())
+    gt, _ = synth_gt
+    res = score_store(store, gt, "av1")
+
+    focal = batch["agents", "category"] == TrackCategory.FOCAL
+    local = displacement_metrics(forecast.trajs[focal].double(),
+                                 batch["agents", "future"][focal].double(),
+                                 forecast.probs[focal].double(), k=(6, 1),
+                                 valid=batch["agents", "future_mask"][focal])
+    order = np.argsort([m["scenario_id"] for m in batch["meta"]], kind="stable")
+    assert res["per_scenario"]["scenario_ids"] == [batch["meta"][i]["scenario_id"]
+                                                   for i in order]
+    for name in ("min_fde_k6", "min_ade_k6", "min_fde_k1", "brier_min_fde_k6"):
+        np.testing.assert_allclose(res["per_scenario"][name], local[name].numpy()[order],
+                                   atol=5e-6, err_msg=name)
+
+    # every kept agent, scored on its valid future steps (tracks dropped by actor selection
+    # have no prediction: allowed and reported)
+    every = score_store(store, gt, "av1", agents="all", allow_missing=True,
+                        groups=("category", "object_type"))
+    mask = batch["agents", "mask"]
+    local = displacement_metrics(forecast.trajs[mask].double(),
+                                 batch["agents", "future"][mask].double(),
+                                 forecast.probs[mask].double(), k=6,
+                                 valid=batch["agents", "future_mask"][mask])["min_fde"]
+    assert every["metrics"]["min_fde_k6"] == pytest.approx(float(local.nanmean()), abs=5e-6)
+    assert every["missing"]["tracks"] == len(gt) - len(store)
+    assert set(every["breakdowns"]["category"]) <= {"focal", "unscored"}
+
+    subsets = hardest_subsets(np.array(res["per_scenario"]["min_fde_k6"]),
+                              res["per_scenario"]["scenario_ids"], percents=(50,))
+    assert len(subsets[50]) == 3
+
+
+# --- ensembles -------------------------------------------------------------------------------
+
+
+def test_ensemble_of_two_copies_gives_the_modes_back(av2_gt):
+    store = _noisy_store(av2_gt, seed=1, scale=10.0)
+    copy = PredictionStore(store.scenario_ids, store.track_ids, store.categories,
+                           store.trajs.copy(), store.probs.copy(),
+                           Provenance("av2", "val", "noisy1", run_id="again"))
+    ens = ensemble_stores([store, copy], k=K)
+    assert ens.keys().tolist() == store.keys().tolist()
+    np.testing.assert_allclose(ens.probs.sum(1), 1.0, atol=1e-12)
+    order = np.argsort(-store.probs, axis=1, kind="stable")
+    want = np.take_along_axis(store.trajs, order[..., None, None], 1)
+    np.testing.assert_allclose(ens.trajs, want, atol=1e-9)
+    np.testing.assert_allclose(ens.probs, np.take_along_axis(store.probs, order, 1), atol=1e-12)
+    assert ens.provenance.predictor == "ensemble"
+    assert [m["run_id"] for m in ens.provenance.extra["members"]] == ["1", "again"]
+
+    worlds = ensemble_stores([store, copy], multi_world=True)
+    np.testing.assert_allclose(worlds.probs.sum(1), 1.0, atol=1e-12)
+    rows = np.flatnonzero(store.scenario_ids == store.scenarios()[0])
+    focal = rows[store.categories[rows] == TrackCategory.FOCAL][0]
+    order = np.argsort(-store.probs[focal], kind="stable")
+    np.testing.assert_allclose(worlds.trajs[rows], store.trajs[rows][:, order], atol=1e-9)
+    np.testing.assert_array_equal(worlds.probs[rows], worlds.probs[rows[:1]].repeat(len(rows), 0))
+    assert score_store(worlds, av2_gt, "av2_multi")["metrics"]["avg_min_fde_k6"] == \
+        pytest.approx(score_store(store, av2_gt, "av2_multi")["metrics"]["avg_min_fde_k6"])
+
+
+def test_ensemble_aligns_row_order_and_refuses_mismatches(av2_gt):
+    a = _noisy_store(av2_gt, seed=1)
+    b = _noisy_store(av2_gt, seed=2)
+    perm = np.random.default_rng(0).permutation(len(b))
+    shuffled = b.take(perm)  # same rows, other order inside the scenarios
+    e1, e2 = ensemble_stores([a, b]), ensemble_stores([a, shuffled])
+    assert e1.trajs.tobytes() == e2.trajs.tobytes()
+
+    with pytest.raises(ValueError, match="different splits"):
+        ensemble_stores([a, PredictionStore(b.scenario_ids, b.track_ids, b.categories, b.trajs,
+                                            b.probs, Provenance("av2", "train", "x"))])
+    with pytest.raises(ValueError, match="other scenarios"):
+        ensemble_stores([a, b.select(scenario_ids=b.scenarios()[1:])])
+    with pytest.raises(ValueError, match=r"other \(scenario, track\) rows"):
+        ensemble_stores([a, b.focal()])
+    with pytest.raises(ValueError, match=r"\[K, T, 2\]"):
+        ensemble_stores([a, _fewer_modes(b)])
+
+
+def _fewer_modes(store: PredictionStore) -> PredictionStore:
+    probs = store.probs[:, :3] / store.probs[:, :3].sum(1, keepdims=True)
+    return PredictionStore(store.scenario_ids, store.track_ids, store.categories,
+                           store.trajs[:, :3].copy(), probs, store.provenance)
+
+
+def test_chunking_changes_no_result(av2_gt, monkeypatch):
+    import trajbench.scoring as scoring
+
+    a, b = _noisy_store(av2_gt, seed=1), _noisy_store(av2_gt, seed=2)
+    whole = score_store(a, av2_gt, "av2_multi")
+    worlds = ensemble_stores([a, b], multi_world=True)
+    tracks = ensemble_stores([a, b])
+    monkeypatch.setattr(scoring, "WORLD_CHUNK", 4)
+    monkeypatch.setattr(scoring, "ENSEMBLE_CHUNK_ROWS", 7)
+    assert score_store(a, av2_gt, "av2_multi")["per_scenario"] == whole["per_scenario"]
+    assert ensemble_stores([a, b], multi_world=True).trajs.tobytes() == worlds.trajs.tobytes()
+    assert ensemble_stores([a, b]).trajs.tobytes() == tracks.trajs.tobytes()
+
+
+def test_oracle_and_ensemble_on_synthetic(synth_gt):
+    """The same checks without the shared samples (synthetic AV1: the focal track is scored)."""
+    gt = synth_gt[0].select("focal")
+    oracle = _oracle_store(gt, dataset="synthetic")
+    for protocol, key in (("av1", "min_fde_k6"), ("av2", "min_fde_k1"),
+                          ("av2_multi", "avg_min_fde_k6")):
+        res = score_store(oracle, gt, protocol)
+        assert res["metrics"][key] == 0.0 and res["num_scenarios"] == 6, protocol
+    twice = ensemble_stores([oracle, oracle])
+    order = np.argsort(-oracle.probs, axis=1, kind="stable")
+    np.testing.assert_allclose(twice.trajs, np.take_along_axis(
+        oracle.trajs, order[..., None, None], 1), atol=1e-9)
+    np.testing.assert_allclose(twice.probs.sum(1), 1.0, atol=1e-12)
+    assert score_store(twice, gt, "av1")["metrics"]["min_fde_k6"] == pytest.approx(0, abs=1e-9)
