@@ -17,9 +17,12 @@ from trajbench.scene import Scene
 
 @dataclass(frozen=True)
 class SyntheticConfig:
-    """Options of the synthetic reader: ``format`` is "auto", "av2" or "av1"."""
+    """Options of the synthetic reader: ``format`` is "auto", "av2" or "av1"; ``map_radius``
+    (AV1 format only) is the half side (m) of the focal-centred square whose lanes are kept
+    (`Av1Adapter`; smaller gives fewer lane segments and faster smoke runs)."""
 
     format: str = "auto"
+    map_radius: float = 80.0
 
 
 def detect_format(root: Path, split: str) -> str:
@@ -55,7 +58,9 @@ class SyntheticAdapter(DatasetAdapter):
                 from trajbench.datasets.argoverse1 import Av1Adapter
 
                 maps = Path(root) / "map_files"
-                self._delegates[key] = Av1Adapter(map_dir=maps if maps.is_dir() else None)
+                self._delegates[key] = Av1Adapter(
+                    map_dir=maps if maps.is_dir() else None, map_radius=self.config.map_radius
+                )
             else:
                 raise ValueError(f"unknown synthetic format {fmt!r}; use auto, av2 or av1")
         return self._delegates[key]

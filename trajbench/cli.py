@@ -13,7 +13,7 @@ from trajbench.adapter import DatasetConfigError
 from trajbench.registry import DATASETS, PREDICTORS
 
 #: modules that add subcommands: each has ``register(subparsers)`` (imports kept lazy inside)
-COMMAND_MODULES: tuple[str, ...] = ()
+COMMAND_MODULES: tuple[str, ...] = ("trajbench.engine.commands", "trajbench.commands")
 
 EPILOG = """\
 typical session:

@@ -1,0 +1,71 @@
+"""Shared fixtures of the engine tests: a tiny AV1-format synthetic dataset and one reference run.
+
+8 train / 4 val scenes, AV1 layout read by the ``av1`` adapter (``map_radius=30``: fewer lanes),
+a small DGFNet (width 16, one layer per stack), batch 2, 3 epochs: one run takes about 2 s.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+SMALL_DGFNET = {"d_actor": 16, "d_lane": 16, "d_rpe": 16, "d_embed": 16, "d_decoder_first": 16,
+                "d_decoder_final": 32, "n_interact": 1, "n_scene_layer": 1,
+                "n_edge_update_layers": 1}
+
+
+@pytest.fixture(scope="session", autouse=True)
+def one_thread():
+    """One torch thread, as the runs use (``--threads 1``): deterministic and, on small shared
+    machines, much faster than oversubscribed intra-op threads."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="session")
+def engine_data(tmp_path_factory) -> Path:
+    from trajbench.datasets.synthetic import generate
+
+    root = tmp_path_factory.mktemp("engine") / "data"
+    generate("av1", root, 8, seed=0, split="train", progress=False)
+    generate("av1", root, 4, seed=0, split="val", progress=False)
+    return root
+
+
+@pytest.fixture(scope="session")
+def workdir(engine_data: Path) -> Path:
+    path = engine_data.parent / "work"
+    path.mkdir()
+    return path
+
+
+def train_args(root: Path, workdir: Path, out: str, *, epochs: int = 3, batch: int = 2,
+               seed: int = 0, extra: tuple[str, ...] = ()) -> list[str]:
+    """The ``trajbench train`` arguments of the test runs (without the program name)."""
+    args = ["train", "--predictor", "dgfnet", "--dataset", "av1", "--root", str(root),
+            "--option", f"map_dir={root / 'map_files'}", "--option", "map_radius=30",
+            "--seed", str(seed), "--out", str(workdir / out), "--workdir", str(workdir),
+            "--epochs", str(epochs), "--batch-size", str(batch), "--threads", "1",
+            "--no-progress", *extra]
+    for key, value in SMALL_DGFNET.items():
+        args += ["--set", f"{key}={value}"]
+    return args
+
+
+def python_cmd(*args: str) -> list[str]:
+    return [sys.executable, *args]
+
+
+@pytest.fixture(scope="session")
+def reference_run(engine_data: Path, workdir: Path) -> Path:
+    """An uninterrupted run (in process) that the other tests compare against."""
+    from trajbench.cli import main
+
+    assert main(train_args(engine_data, workdir, "ref")) == 0
+    return workdir / "ref"

@@ -1,0 +1,115 @@
+"""``trajbench train``: the subcommand (registered through ``trajbench.cli.COMMAND_MODULES``)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+TRAIN_EPILOG = """\
+examples:
+  trajbench train --predictor dgfnet --dataset av1 --root data/av1 \\
+      --option map_dir=data/av1/map_files --seed 42 --out runs/dgfnet-s42
+  torchrun --nproc_per_node 4 -m trajbench train ... --batch-size 16   (global batch, 4 per GPU)
+
+outputs in RUN_DIR: config.json (spec + run id), log.jsonl (per step and per epoch), last.pt,
+best.pt (lowest val brier-minFDE, K=6), epoch_XXX.pt (20/40/60/80 %), val_last.json /
+val_best.json (per-scenario focal metrics), metrics.json and DONE. Re-running the same command
+resumes an interrupted run from last.pt and does nothing for a finished one.
+"""
+
+
+def _parse_pairs(pairs: list[str]) -> dict[str, object]:
+    from trajbench.cli import _parse_options
+
+    return _parse_options(pairs)
+
+
+def _floats(text: str | None) -> list[float] | None:
+    if text is None:
+        return None
+    return [float(x) for x in text.split(",") if x.strip()]
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from trajbench.engine.distributed import env_world, init_distributed, shutdown
+    from trajbench.engine.loop import train
+    from trajbench.engine.runs import make_spec
+
+    _, world, _ = env_world()
+    spec = make_spec(
+        args.predictor, args.dataset, args.root, seed=args.seed,
+        options=_parse_pairs(args.option), overrides=_parse_pairs(args.set), epochs=args.epochs,
+        batch_size=args.batch_size, lr_milestones=_floats(args.lr_milestones),
+        lr_values=_floats(args.lr_values),
+        mirror=None if args.mirror == "none" else args.mirror, val_schedule=args.val_schedule,
+        limit_train=args.limit_train, limit_val=args.limit_val, world_size=world)
+    info = init_distributed(args.device)
+    try:
+        result = train(spec, args.out, workdir=args.workdir, cache_root=args.cache,
+                       threads=args.threads, progress=not args.no_progress,
+                       keep_milestones=not args.no_milestones, force=args.force,
+                       num_workers=args.workers, info=info)
+    finally:
+        shutdown(info)
+    if info.rank != 0:
+        return 0
+    m = result.metrics
+    state = "already finished, nothing to do" if result.skipped else \
+        f"finished in {result.seconds:.1f} s"
+    print(f"run {result.run_id} ({state}): {result.run_dir}")
+    if m.get("best"):
+        best = m["best"]
+        print(f"  best epoch {m['best_epoch'] + 1}: brier-minFDE(6) {best['brier_min_fde_k6']:.4f}"
+              f"  minFDE(6) {best['min_fde_k6']:.4f}  minADE(6) {best['min_ade_k6']:.4f}"
+              f"  MR(6) {best['miss_k6']:.4f}  (n={best['n']})")
+    print(f"  wrote {result.run_dir / 'config.json'}, log.jsonl, last.pt, best.pt, metrics.json")
+    if args.json:
+        json.dump({k: v for k, v in m.items() if k != "history"}, sys.stdout, indent=2)
+        print()
+    return 0
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "train", help="train a predictor (reference recipe; resumable; torchrun for DDP)",
+        formatter_class=argparse.RawDescriptionHelpFormatter, epilog=TRAIN_EPILOG,
+        description="Train a registered predictor on a dataset with the DGFNet recipe: Adam, "
+                    "polyline LR per epoch, batch 16 (shuffle, drop_last), mirror augmentation, "
+                    "validation on the focal agent, best checkpoint by val brier-minFDE (K=6). "
+                    "The train and val splits under --root are preprocessed (cached, shared "
+                    "by runs of the same workdir) first.")
+    p.add_argument("--predictor", required=True, help="registry name, e.g. dgfnet, lanegcn")
+    p.add_argument("--dataset", required=True, help="registry name: av1, av2, synthetic, ...")
+    p.add_argument("--root", required=True, help="dataset root with train/ and val/")
+    p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
+                   help="dataset adapter option, e.g. --option map_dir=DIR (AV1 maps)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="predictor config override, e.g. --set dropout=0 (JSON values)")
+    p.add_argument("--seed", type=int, required=True, help="base seed (the reference uses 42)")
+    p.add_argument("--out", required=True, metavar="RUN_DIR", help="run folder")
+    p.add_argument("--epochs", type=int, default=50)
+    p.add_argument("--batch-size", type=int, default=16,
+                   help="global batch (per rank: batch / world size)")
+    p.add_argument("--lr-milestones", default=None, metavar="E0,E1,...",
+                   help="polyline LR milestones in epochs (default 0,5,35,40)")
+    p.add_argument("--lr-values", default=None, metavar="V0,V1,...",
+                   help="polyline LR values (default 5e-5,5e-4,3e-4,1e-4)")
+    p.add_argument("--mirror", choices=("fixed", "reference", "none"), default="fixed",
+                   help="mirror augmentation (default: fixed, the corrected version)")
+    p.add_argument("--val-schedule", choices=("auto", "every", "reference"), default="auto",
+                   help="every epoch; reference: every 2 epochs and every epoch from 25, best "
+                        "from 25; auto: every for runs under 50 epochs, else reference")
+    p.add_argument("--limit-train", type=int, default=None, help="first N train scenarios")
+    p.add_argument("--limit-val", type=int, default=None, help="first N val scenarios")
+    p.add_argument("--workdir", default=None, help="shared folder (default: RUN_DIR's parent)")
+    p.add_argument("--cache", default=None, help="feature cache root (default: WORKDIR/cache)")
+    p.add_argument("--device", default="auto", help="auto (CUDA if available), cpu, cuda")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes")
+    p.add_argument("--no-milestones", action="store_true", help="no epoch_XXX.pt copies")
+    p.add_argument("--force", action="store_true",
+                   help="discard RUN_DIR if it holds a different run instead of refusing")
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--json", action="store_true", help="also print metrics.json")
+    p.set_defaults(func=cmd_train)

@@ -1,0 +1,140 @@
+"""Evaluation: a predictor over a split → a prediction store (city frame) and its metrics.
+
+`predict_store` runs a model over a feature cache in batches and keeps every real agent's K
+trajectories (converted once by `trajbench.forecast.forecast_to_city`) with provenance.
+`evaluate` adds the data preparation (preprocess the split into the shared cache) and the
+scoring against ground truth read by the dataset adapter (`trajbench.scoring`), and writes
+``OUT/predictions.parquet`` and ``OUT/metrics.json`` atomically. A split without futures (a test
+split) gets a store and no metrics.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from tqdm import tqdm
+
+from trajbench.batch import SceneDataset, make_loader
+from trajbench.cache import atomic_write_text
+from trajbench.features.config import FeatureConfig
+from trajbench.forecast import Predictor, forecast_to_city
+from trajbench.predictions import PredictionStore, Provenance
+from trajbench.preprocess import preprocess
+from trajbench.registry import DATASETS
+
+PROTOCOLS = {"av1": ("av1",), "av2": ("av2", "av2_multi")}
+
+
+@dataclass(frozen=True)
+class EvalResult:
+    """Where an evaluation wrote its outputs, and its metrics (None without ground truth)."""
+
+    store_path: Path
+    metrics_path: Path | None
+    metrics: dict[str, Any] | None
+
+
+def predict_store(
+    model: Predictor,
+    dataset: SceneDataset,
+    provenance: Provenance,
+    batch_size: int = 16,
+    device: str | torch.device = "cpu",
+    only: str = "all",
+    progress: bool = True,
+) -> PredictionStore:
+    """Predictions of `model` for every scene of `dataset` (no augmentation), city frame."""
+    model.eval().to(device)
+    parts = []
+    loader = make_loader(dataset, batch_size)
+    with torch.no_grad():
+        for batch in tqdm(loader, desc=f"predict {provenance.predictor}", disable=not progress,
+                          unit="batch"):
+            batch = batch.to(device)
+            forecast = model(batch)
+            city = forecast_to_city(forecast, batch).cpu().numpy()
+            parts.append(PredictionStore.from_batch(
+                city, forecast.probs.detach().double().cpu().numpy(),
+                batch["agents", "mask"].cpu().numpy(), batch["agents", "category"].cpu().numpy(),
+                batch["meta"], provenance, only=only,
+            ))
+    if not parts:
+        raise ValueError(f"no scenes to predict in {dataset.cache.path}")
+    return PredictionStore.concat(parts)
+
+
+def prepare_split(
+    dataset: str,
+    root: str | Path,
+    split: str,
+    cache_root: str | Path,
+    options: dict[str, Any] | None = None,
+    limit: int | None = None,
+    layout: str | None = None,
+    progress: bool = True,
+):
+    """Preprocess `split` (resumable, shared by version hash) → (adapter, feature cache dir)."""
+    adapter = DATASETS.get(dataset).build(**(options or {}))
+    data_layout = adapter.data_format(Path(root), split)
+    if layout is not None and layout != data_layout:
+        raise ValueError(f"{root}/{split} holds {data_layout} data but the predictor needs "
+                         f"the {layout} layout")
+    report = preprocess(adapter, root, split, cache_root, config=FeatureConfig.for_dataset(
+        data_layout), limit=limit, progress=progress, dataset_name=dataset)
+    if report.failed:
+        print(report.summary())
+    return adapter, report.cache_dir, data_layout
+
+
+def evaluate(
+    model: Predictor,
+    provenance: Provenance,
+    root: str | Path,
+    out_dir: str | Path,
+    cache_root: str | Path,
+    options: dict[str, Any] | None = None,
+    limit: int | None = None,
+    batch_size: int = 16,
+    device: str | torch.device = "cpu",
+    progress: bool = True,
+) -> EvalResult:
+    """Predict `provenance.split` of `provenance.dataset` under `root`, write the store, score it.
+
+    Metrics follow the data's protocol: AV1 (focal agent, K = 6 and 1, renormalised), AV2
+    single-agent (focal, probabilities as given) plus AV2 multi-world (scored tracks)."""
+    from trajbench.scoring import load_ground_truth, score_store
+
+    start = time.perf_counter()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    adapter, cache_dir, layout = prepare_split(
+        provenance.dataset, root, provenance.split, cache_root, options, limit,
+        getattr(model, "layout", None), progress,
+    )
+    store = predict_store(model, SceneDataset(cache_dir), provenance, batch_size, device,
+                          progress=progress)
+    store_path = store.write(out / "predictions.parquet")
+    try:
+        truth, failures = load_ground_truth(adapter, Path(root), provenance.split,
+                                            scenario_ids=list(store.scenarios()),
+                                            progress=progress)
+    except ValueError as exc:  # e.g. a test split: no futures to score against
+        print(f"no metrics for {provenance.split}: {exc}")
+        return EvalResult(store_path, None, None)
+    metrics: dict[str, Any] = {
+        "provenance": provenance.to_dict(),
+        "num_scenarios": len(store.scenarios()),
+        "ground_truth_failures": failures,
+    }
+    for protocol in PROTOCOLS[layout]:
+        metrics[protocol] = score_store(store, truth, protocol=protocol)
+    metrics["metrics"] = metrics[PROTOCOLS[layout][0]]["metrics"]
+    metrics["seconds"] = time.perf_counter() - start
+    metrics_path = out / "metrics.json"
+    atomic_write_text(metrics_path, json.dumps(metrics, indent=1, default=float))
+    return EvalResult(store_path, metrics_path, metrics)

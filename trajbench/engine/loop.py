@@ -1,0 +1,361 @@
+"""The training loop: the reference recipe (section 4.2), resumable, single process or DDP.
+
+One call of `train` runs (or resumes, or skips) the run described by a `RunSpec` in ``RUN_DIR``
+(layout and checkpoint format: `trajbench.engine.runs`). Per epoch ``e``:
+
+1. LR = polyline(e) on every Adam param group; torch / numpy / random reseeded from
+   ``(seed, rank, epoch)`` (dropout differs per rank; resume is exact without replaying RNG);
+2. this rank's slice of the ``(seed, epoch)``-shuffled global batches (`engine.data`), mirror
+   draws per ``(seed, epoch, scene index)``; one optimizer step per batch, losses logged per step
+   (mean over ranks);
+3. validation when the schedule says so (always on the final epoch); best = lowest
+   ``brier_min_fde_k6`` among eligible epochs;
+4. rank 0 writes ``best.pt`` (when improved), then ``last.pt``, then the milestone copy, each
+   atomically; a kill at any moment resumes from the last complete epoch, and the log is cut
+   back to that epoch.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import random
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from trajbench.batch import SceneDataset
+from trajbench.cache import atomic_write_text, remove_stale_temp_files
+from trajbench.engine import data as D
+from trajbench.engine import distributed as dist
+from trajbench.engine.runs import (
+    CHECKPOINT_FORMAT,
+    RunSpec,
+    build_predictor,
+    check_run_dir,
+    clear_run_dir,
+    copy_durable,
+    is_done,
+    load_checkpoint,
+    read_config,
+    run_hash,
+    save_checkpoint,
+    write_config,
+)
+from trajbench.engine.schedule import PolylineLR, ValSchedule, milestone_epochs
+from trajbench.engine.validate import BEST_METRIC, ValResult, validate
+from trajbench.features.config import FeatureConfig
+
+
+@dataclass
+class TrainResult:
+    """What `train` did: ``skipped`` is True when the run was already finished; ``model`` is
+    the trained predictor after the last epoch (None when skipped)."""
+
+    run_dir: Path
+    run_id: str
+    metrics: dict[str, Any]
+    skipped: bool
+    seconds: float
+    model: torch.nn.Module | None = None
+
+
+class RunLog:
+    """Append-only JSONL log (rank 0), flushed per line; `truncate` drops epochs >= n."""
+
+    def __init__(self, path: Path, enabled: bool) -> None:
+        self.path, self.enabled, self._file = path, enabled, None
+
+    def truncate(self, epochs_done: int) -> None:
+        if not self.enabled or not self.path.is_file():
+            return
+        kept = []
+        for line in self.path.read_text().splitlines():
+            try:
+                record = json.loads(line)
+            except json.JSONDecodeError:  # a line torn by a kill
+                continue
+            if record.get("epoch", 0) < epochs_done:
+                kept.append(line)
+        atomic_write_text(self.path, "".join(f"{line}\n" for line in kept))
+
+    def write(self, record: dict[str, Any]) -> None:
+        if not self.enabled:
+            return
+        if self._file is None:
+            self._file = open(self.path, "a")  # noqa: SIM115 - kept open for the whole run
+        self._file.write(json.dumps(record) + "\n")
+        self._file.flush()
+
+    def close(self) -> None:
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+
+def _tensorboard(run_dir: Path, enabled: bool, purge_step: int):
+    if not enabled:
+        return None
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:  # optional
+        return None
+    return SummaryWriter(str(run_dir / "tb"), purge_step=purge_step or None)
+
+
+def seed_everything(seed: int) -> None:
+    seed = int(seed) % (2**32)
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)  # also seeds every CUDA device
+
+
+def _rng_record() -> dict[str, Any]:
+    np_state = np.random.get_state()
+    return {"torch": torch.get_rng_state(),
+            "numpy": [np_state[0], np_state[1].tolist(), *map(float, np_state[2:])],
+            "python": [random.getstate()[0], list(random.getstate()[1])]}
+
+
+def _batch_to(batch, device: torch.device):
+    return batch if device.type == "cpu" else batch.to(device)
+
+
+def _prepare_data(spec: RunSpec, cache_root: Path, info: dist.DistInfo,
+                  progress: bool) -> dict[str, Path]:
+    """Rank 0 preprocesses train and val (resumable); the others wait and get the paths."""
+    dirs = None
+    if info.is_main:
+        adapter = D.build_adapter(spec.dataset, spec.options)
+        config = FeatureConfig.for_dataset(spec.layout)
+        if config.to_dict() != spec.feature_config:
+            raise ValueError("the feature config of this trajbench version differs from the "
+                             "run's (config.json); start a new run")
+        dirs = {split: str(D.prepare_split(adapter, spec.dataset, spec.root, split, cache_root,
+                                           config, limit, progress))
+                for split, limit in (("train", spec.limit_train), ("val", spec.limit_val))}
+    dirs = dist.broadcast_object(info, dirs)
+    return {k: Path(v) for k, v in dirs.items()}
+
+
+def _finish(run_dir: Path, spec: RunSpec, state: dict[str, Any], seconds: float) -> dict:
+    history = state["history"]
+    final = next((h for h in reversed(history) if h.get("val")), None)
+    best = state["best"]
+    metrics = {
+        "run_id": run_hash(spec), "predictor": spec.predictor, "dataset": spec.dataset,
+        "seed": spec.seed, "epochs": spec.epochs, "best_metric": BEST_METRIC,
+        "best_epoch": best["epoch"], "best": best["metrics"],
+        "final_epoch": final["epoch"] if final else None, "final": final["val"] if final else None,
+        "train_loss_final": history[-1]["train_loss"] if history else None,
+        "history": [{k: v for k, v in h.items() if k != "seconds"} for h in history],
+        "seconds": seconds,
+    }
+    atomic_write_text(run_dir / "metrics.json", json.dumps(metrics, indent=2))
+    atomic_write_text(run_dir / "DONE", run_hash(spec) + "\n")
+    return metrics
+
+
+def train(spec: RunSpec, run_dir: str | Path, *, workdir: str | Path | None = None,
+          cache_root: str | Path | None = None, device: str = "auto", threads: int | None = None,
+          progress: bool = True, keep_milestones: bool = True, force: bool = False,
+          num_workers: int = 0, info: dist.DistInfo | None = None) -> TrainResult:
+    """Train (or resume, or skip when finished) the run `spec` in `run_dir`.
+
+    Args:
+        workdir: shared folder of runs (default: ``run_dir``'s parent); caches go to
+            ``workdir/cache`` unless `cache_root` is given.
+        device: ``auto`` (CUDA if available), ``cpu``, ``cuda``, ...
+        threads: torch intra-op threads (None: torch's default).
+        keep_milestones: keep ``epoch_XXX.pt`` copies at 20/40/60/80 % of the epochs.
+        force: discard a run folder that belongs to another spec instead of refusing.
+        info: an already initialised process group (default: from the torchrun environment).
+    """
+    t0 = time.perf_counter()
+    run_dir = Path(run_dir).resolve()
+    own_group = info is None
+    info = info or dist.init_distributed(device)
+    try:
+        if spec.world_size != info.world_size:
+            raise ValueError(f"the spec is for {spec.world_size} processes, this run has "
+                             f"{info.world_size}")
+        return _train(spec, run_dir, workdir, cache_root, threads, progress, keep_milestones,
+                      force, num_workers, info, t0)
+    finally:
+        if own_group:
+            dist.shutdown(info)
+
+
+def _train(spec: RunSpec, run_dir: Path, workdir, cache_root, threads, progress,
+           keep_milestones, force, num_workers, info: dist.DistInfo, t0: float) -> TrainResult:
+    run_id = run_hash(spec)
+    if threads:
+        torch.set_num_threads(int(threads))
+    existing = read_config(run_dir)
+    if existing is not None and existing.get("run_id") != run_id:
+        if not force:
+            check_run_dir(run_dir, spec)  # raises, on every rank
+        if info.is_main:
+            clear_run_dir(run_dir)
+        dist.barrier(info)
+    if is_done(run_dir):
+        metrics = json.loads((run_dir / "metrics.json").read_text())
+        return TrainResult(run_dir, run_id, metrics, True, time.perf_counter() - t0)
+    workdir = Path(workdir) if workdir else run_dir.parent
+    cache_root = Path(cache_root) if cache_root else workdir / "cache"
+    main = info.is_main
+    show = progress and main
+    if main:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        remove_stale_temp_files(run_dir)  # half-written checkpoints of a killed run
+        write_config(run_dir, spec, {"workdir": str(workdir), "cache_root": str(cache_root),
+                                     "device": str(info.device), "threads": threads,
+                                     "num_workers": num_workers})
+    caches = _prepare_data(spec, cache_root, info, show)
+
+    # model, optimizer, resume
+    seed_everything(spec.seed)
+    model = build_predictor(spec.predictor, spec.predictor_config).to(info.device)
+    lr_at = PolylineLR(tuple(spec.lr["milestones"]), tuple(spec.lr["values"]))
+    opt = spec.optimizer
+    optimizer = torch.optim.Adam(model.parameters(), lr=lr_at(0), betas=tuple(opt["betas"]),
+                                 weight_decay=opt["weight_decay"])
+    state: dict[str, Any] = {"epoch": 0, "global_step": 0,
+                             "best": {"epoch": -1, "value": math.inf, "metrics": None},
+                             "history": []}
+    last = run_dir / "last.pt"
+    if last.is_file():
+        ckpt = load_checkpoint(last)
+        if ckpt.get("run_id") != run_id:
+            raise ValueError(f"{last} belongs to run {ckpt.get('run_id')}, not {run_id}")
+        model.load_state_dict(ckpt["model"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        state = {k: ckpt[k] for k in ("epoch", "global_step", "best", "history")}
+    log = RunLog(run_dir / "log.jsonl", main)
+    log.truncate(state["epoch"])
+    if state["epoch"] >= spec.epochs:  # killed after the last checkpoint, before DONE
+        metrics = _finish(run_dir, spec, state, time.perf_counter() - t0) if main else {}
+        dist.barrier(info)
+        return TrainResult(run_dir, run_id, metrics, False, time.perf_counter() - t0, model)
+
+    ddp_model = dist.wrap_model(model, info)
+    with_rpe = "rpe" in getattr(model, "consumes", ("rpe",))
+    train_set = SceneDataset(caches["train"], mirror_mode=spec.mirror,
+                             mirror_prob=spec.mirror_prob, seed=spec.seed)
+    val_set = SceneDataset(caches["val"])
+    per_rank = spec.batch_size // info.world_size
+    val_loader = D.loader(val_set, D.val_batches(len(val_set), per_rank, info.world_size,
+                                                 info.rank), with_rpe, num_workers)
+    schedule = ValSchedule(**{k: v for k, v in spec.val_schedule.items()})
+    milestones = milestone_epochs(spec.epochs) if keep_milestones else set()
+    board = _tensorboard(run_dir, main, state["global_step"])
+    try:
+        for epoch in range(state["epoch"], spec.epochs):
+            summary = _run_epoch(epoch, spec, ddp_model, model, optimizer, lr_at, train_set,
+                                 val_loader, schedule, info, with_rpe, num_workers, state, log,
+                                 board, show)
+            if main:
+                _checkpoint(run_dir, run_id, spec, model, optimizer, state, summary, milestones)
+            dist.barrier(info)
+    finally:
+        log.close()
+        if board is not None:
+            board.close()
+    metrics = _finish(run_dir, spec, state, time.perf_counter() - t0) if main else {}
+    dist.barrier(info)
+    return TrainResult(run_dir, run_id, metrics, False, time.perf_counter() - t0, model.eval())
+
+
+def _run_epoch(epoch, spec, ddp_model, model, optimizer, lr_at, train_set, val_loader,
+               schedule: ValSchedule, info, with_rpe, num_workers, state, log: RunLog, board,
+               show) -> dict[str, Any]:
+    """One epoch of training (+ validation when scheduled); updates `state` in place."""
+    t_epoch = time.perf_counter()
+    lr = lr_at(epoch)
+    for group in optimizer.param_groups:
+        group["lr"] = lr
+    seed_everything(D.derive_seed("epoch", spec.seed, info.rank, epoch))
+    train_set.set_epoch(epoch)
+    batches = D.epoch_batches(len(train_set), spec.batch_size, spec.seed, epoch,
+                              info.world_size, info.rank)
+    ddp_model.train()
+    sums: dict[str, float] = {}
+    bar = tqdm(D.loader(train_set, batches, with_rpe, num_workers), total=len(batches),
+               desc=f"epoch {epoch + 1}/{spec.epochs}", disable=not show)
+    for batch in bar:
+        batch = _batch_to(batch, info.device)
+        losses = model.loss(ddp_model(batch), batch)
+        optimizer.zero_grad(set_to_none=True)
+        losses["loss"].backward()
+        optimizer.step()
+        names = sorted(losses)
+        values = dist.mean_over_ranks(info, torch.stack(
+            [torch.as_tensor(losses[k]).detach().double().reshape(()) for k in names]))
+        terms = dict(zip(names, values.cpu().tolist(), strict=True))
+        if not math.isfinite(terms["loss"]):
+            raise FloatingPointError(f"non-finite loss {terms['loss']} at epoch {epoch}, step "
+                                     f"{state['global_step']}")
+        for k, v in terms.items():
+            sums[k] = sums.get(k, 0.0) + v
+        log.write({"kind": "step", "epoch": epoch, "step": state["global_step"], "lr": lr,
+                   **terms})
+        if board is not None:
+            for k, v in terms.items():
+                board.add_scalar(f"train/{k}", v, state["global_step"])
+        state["global_step"] += 1
+        bar.set_postfix(loss=f"{terms['loss']:.3f}")
+    bar.close()
+    n_steps = max(len(batches), 1)
+    summary: dict[str, Any] = {"epoch": epoch, "lr": lr, "steps": len(batches),
+                               "train_loss": sums.get("loss", math.nan) / n_steps,
+                               "train": {k: v / n_steps for k, v in sums.items()}}
+    val: ValResult | None = None
+    if schedule.validates(epoch, spec.epochs):
+        val = validate(model, val_loader, info, show, desc=f"val {epoch + 1}")
+        summary["val"] = val.metrics
+        value = val.metrics.get(BEST_METRIC, math.nan)
+        best = state["best"]
+        better = math.isfinite(value) and (not math.isfinite(best["value"])
+                                           or value < best["value"])
+        if schedule.eligible(epoch, spec.epochs) and (best["epoch"] < 0 or better):
+            state["best"] = {"epoch": epoch, "value": float(value), "metrics": val.metrics}
+            summary["new_best"] = True
+        if board is not None:
+            for k, v in val.metrics.items():
+                board.add_scalar(f"val/{k}", v, epoch)
+    summary["best_epoch"] = state["best"]["epoch"]
+    summary["seconds"] = time.perf_counter() - t_epoch
+    summary["val_scenarios"] = val.scenarios if (val is not None and info.is_main) else None
+    log.write({"kind": "epoch", **{k: v for k, v in summary.items() if k != "val_scenarios"}})
+    state["epoch"] = epoch + 1
+    return summary
+
+
+def _checkpoint(run_dir: Path, run_id: str, spec: RunSpec, model, optimizer, state, summary,
+                milestones: set[int]) -> None:
+    """Rank 0: val files, ``best.pt`` (if improved), ``last.pt``, milestone copy; all atomic."""
+    scenarios = summary.pop("val_scenarios", None)
+    state["history"].append(summary)
+    ckpt = {
+        "format": CHECKPOINT_FORMAT, "run_id": run_id, "predictor": spec.predictor,
+        "predictor_config": spec.predictor_config, "epoch": state["epoch"],
+        "global_step": state["global_step"], "lr": summary["lr"],
+        "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+        "optimizer": optimizer.state_dict(), "best": state["best"],
+        "history": state["history"], "world_size": spec.world_size, "rng": _rng_record(),
+    }
+    if scenarios is not None:
+        text = json.dumps(scenarios)
+        if summary.get("new_best"):
+            atomic_write_text(run_dir / "val_best.json", text)
+        atomic_write_text(run_dir / "val_last.json", text)
+    if summary.get("new_best"):
+        save_checkpoint(run_dir / "best.pt", ckpt)
+    save_checkpoint(run_dir / "last.pt", ckpt)
+    if state["epoch"] in milestones:
+        copy_durable(run_dir / "last.pt", run_dir / f"epoch_{state['epoch']:03d}.pt")

@@ -1,0 +1,328 @@
+"""Run specs, run ids, the run folder and its checkpoints.
+
+A run is identified by the hash of its `RunSpec` (``run_hash``): everything that determines the
+trained weights on a given device. Deliberately **not** hashed: ``root`` and path-valued adapter
+options (``map_dir``), so the same data in another folder or machine gives the same run id; the
+data enter the hash through ``data`` (per split, the relative file names and sizes, see
+`trajbench.engine.data.data_fingerprint`). Runtime choices (device, threads, workers, progress
+bars, cache location) are recorded in ``config.json`` under ``runtime`` but not hashed either.
+
+Run folder::
+
+    RUN_DIR/config.json     {"run_id", "spec": RunSpec, "hash_excludes", "runtime"}
+    RUN_DIR/log.jsonl       one JSON object a line: {"kind": "step" | "epoch", "epoch", ...}
+    RUN_DIR/last.pt         checkpoint after the last completed epoch (resume point)
+    RUN_DIR/best.pt         checkpoint of the best epoch (lowest val brier_min_fde_k6)
+    RUN_DIR/epoch_XXX.pt    copies after XXX completed epochs (20/40/60/80 %), optional
+    RUN_DIR/val_last.json   per-scenario focal metrics of the last validation (and val_best.json)
+    RUN_DIR/metrics.json    best epoch, best and final val metrics, per-epoch history
+    RUN_DIR/DONE            written last (contains the run id): the run is finished
+
+Checkpoint format (`CHECKPOINT_FORMAT`; ``torch.save`` of a dict of tensors and plain types, so
+``torch.load(path, weights_only=True)`` reads it)::
+
+    {"format", "run_id", "predictor", "predictor_config": dict,
+     "epoch": completed epochs, "global_step": optimizer steps so far, "lr": LR of the last epoch,
+     "model": state_dict, "optimizer": Adam state_dict,
+     "best": {"epoch": int (-1: none yet), "value": float, "metrics": dict | None},
+     "history": [per-epoch summaries], "world_size": int,
+     "rng": {"torch": ByteTensor, "numpy": list, "python": list}  (rank 0, informational: every
+            epoch reseeds torch / numpy / random from (seed, rank, epoch))}
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from trajbench.cache import _durable_replace, atomic_write_text, temp_path
+from trajbench.registry import PREDICTORS
+
+SPEC_FORMAT = "trajbench-run/1"
+CHECKPOINT_FORMAT = "trajbench-checkpoint/1"
+#: spec fields left out of the run hash (see the module docstring)
+HASH_EXCLUDES = ("root",)
+#: adapter options that name local paths (left out of the run hash)
+PATH_OPTIONS = ("map_dir",)
+RUN_FILES = ("config.json", "log.jsonl", "last.pt", "best.pt", "metrics.json", "DONE",
+             "val_last.json", "val_best.json")
+
+
+class RunMismatchError(ValueError):
+    """The run folder belongs to another run spec."""
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """Everything that determines a training run (JSON-serialisable; see `run_hash`)."""
+
+    predictor: str
+    predictor_config: dict[str, Any]
+    dataset: str
+    root: str
+    options: dict[str, Any]
+    layout: str
+    feature_config: dict[str, Any]
+    data: dict[str, str]
+    seed: int
+    epochs: int
+    batch_size: int
+    lr: dict[str, Any]
+    optimizer: dict[str, Any] = field(
+        default_factory=lambda: {"name": "adam", "betas": [0.9, 0.999], "weight_decay": 0.0})
+    mirror: str | None = "fixed"
+    mirror_prob: float = 0.3
+    val_schedule: dict[str, Any] = field(default_factory=dict)
+    limit_train: int | None = None
+    limit_val: int | None = None
+    world_size: int = 1
+    format: str = SPEC_FORMAT
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> RunSpec:
+        names = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in data.items() if k in names})
+
+
+def _canonical(spec: RunSpec) -> str:
+    data = spec.to_dict()
+    for key in HASH_EXCLUDES:
+        data.pop(key, None)
+    data["options"] = {k: v for k, v in data["options"].items() if k not in PATH_OPTIONS}
+    return json.dumps(data, sort_keys=True, separators=(",", ":"), allow_nan=False)
+
+
+def run_hash(spec: RunSpec) -> str:
+    """The run id: 16 hex digits of the SHA-256 of the canonical spec JSON (module docstring)."""
+    return hashlib.sha256(_canonical(spec).encode()).hexdigest()[:16]
+
+
+def spec_diff(a: RunSpec, b: RunSpec) -> list[str]:
+    """Names of the hashed fields where two specs differ."""
+    da, db = json.loads(_canonical(a)), json.loads(_canonical(b))
+    return sorted(k for k in set(da) | set(db) if da.get(k) != db.get(k))
+
+
+def config_from_dict(config_class: type | None, data: dict[str, Any]):
+    """Rebuild a predictor config dataclass from `dataclasses.asdict` output (lists → tuples
+    where the field's default is a tuple)."""
+    if config_class is None:
+        return None
+    kwargs = {}
+    for f in dataclasses.fields(config_class):
+        if f.name not in data or not f.init:
+            continue
+        value = data[f.name]
+        default = f.default_factory() if f.default_factory is not dataclasses.MISSING \
+            else f.default
+        if isinstance(default, tuple) and isinstance(value, list):
+            value = tuple(value)
+        kwargs[f.name] = value
+    return config_class(**kwargs)
+
+
+def build_predictor(name: str, config: dict[str, Any] | None = None):
+    """Predictor ``name`` built from a config dict (default config when None)."""
+    entry = PREDICTORS.get(name)
+    if config is None or entry.config is None:
+        return entry.build()
+    return entry.build(config_from_dict(entry.config, config))
+
+
+# ---- config.json, DONE ----------------------------------------------------------------------
+
+def read_config(run_dir: Path) -> dict[str, Any] | None:
+    path = Path(run_dir) / "config.json"
+    if not path.is_file():
+        return None
+    return json.loads(path.read_text())
+
+
+def write_config(run_dir: Path, spec: RunSpec, runtime: dict[str, Any]) -> None:
+    Path(run_dir).mkdir(parents=True, exist_ok=True)
+    atomic_write_text(Path(run_dir) / "config.json", json.dumps({
+        "run_id": run_hash(spec), "spec": spec.to_dict(),
+        "hash_excludes": [*HASH_EXCLUDES, *(f"options.{k}" for k in PATH_OPTIONS)],
+        "runtime": runtime}, indent=2))
+
+
+def is_done(run_dir: str | Path) -> bool:
+    """Whether ``RUN_DIR`` holds a finished run (``DONE`` and ``metrics.json`` present)."""
+    run_dir = Path(run_dir)
+    return (run_dir / "DONE").is_file() and (run_dir / "metrics.json").is_file()
+
+
+def find_run(workdir: str | Path, spec: RunSpec | str, done_only: bool = False) -> Path | None:
+    """A run folder below `workdir` (up to two levels deep) whose run id is `spec`'s (or the
+    given id); finished runs first. None when there is none."""
+    run_id = spec if isinstance(spec, str) else run_hash(spec)
+    found = []
+    for pattern in ("*/config.json", "*/*/config.json"):
+        for path in sorted(Path(workdir).glob(pattern)):
+            try:
+                if json.loads(path.read_text()).get("run_id") == run_id:
+                    found.append(path.parent)
+            except (OSError, json.JSONDecodeError):
+                continue
+    done = [p for p in found if is_done(p)]
+    if done_only:
+        return done[0] if done else None
+    return (done or found or [None])[0]
+
+
+def check_run_dir(run_dir: Path, spec: RunSpec) -> None:
+    """Raise `RunMismatchError` when ``RUN_DIR/config.json`` belongs to another spec."""
+    existing = read_config(run_dir)
+    if existing is None or existing.get("run_id") == run_hash(spec):
+        return
+    try:
+        diff = ", ".join(spec_diff(RunSpec.from_dict(existing["spec"]), spec)) or "format"
+    except (KeyError, TypeError):
+        diff = "unreadable spec"
+    raise RunMismatchError(
+        f"{run_dir} holds run {existing.get('run_id')} (a different spec: {diff} differ), "
+        f"not run {run_hash(spec)}; choose another --out, or pass --force to discard it")
+
+
+def clear_run_dir(run_dir: Path) -> None:
+    """Delete a run's files (for ``--force``)."""
+    run_dir = Path(run_dir)
+    for name in RUN_FILES:
+        (run_dir / name).unlink(missing_ok=True)
+    for path in run_dir.glob("epoch_*.pt"):
+        path.unlink()
+    shutil.rmtree(run_dir / "tb", ignore_errors=True)
+
+
+# ---- checkpoints ----------------------------------------------------------------------------
+
+def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
+    """``torch.save`` to a temp file, fsync, rename: a kill leaves the old or the new file."""
+    path = Path(path)
+    tmp = temp_path(path)
+    torch.save(state, tmp)
+    _durable_replace(tmp, path)
+
+
+def copy_durable(src: Path, dst: Path) -> None:
+    tmp = temp_path(Path(dst))
+    shutil.copyfile(src, tmp)
+    _durable_replace(tmp, Path(dst))
+
+
+def load_checkpoint(path: str | Path) -> dict[str, Any]:
+    state = torch.load(Path(path), map_location="cpu", weights_only=True)
+    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path}: not a trajbench training checkpoint ({CHECKPOINT_FORMAT})")
+    return state
+
+
+def checkpoint_path(run_dir: str | Path, checkpoint: str | Path = "best") -> Path:
+    if str(checkpoint) in ("best", "last"):
+        return Path(run_dir) / f"{checkpoint}.pt"
+    return Path(checkpoint)
+
+
+def load_model(run_dir: str | Path, checkpoint: str | Path = "best",
+               device: str | torch.device = "cpu") -> tuple[Any, dict[str, Any]]:
+    """The trained predictor of ``RUN_DIR`` (eval mode) and the run info.
+
+    `checkpoint`: ``"best"``, ``"last"`` or a checkpoint path. The info holds ``run_id``,
+    ``spec`` (dict), ``checkpoint`` (path), ``epoch`` (completed epochs), ``best`` and
+    ``metrics`` (``metrics.json`` if the run finished, else None).
+    """
+    run_dir = Path(run_dir)
+    config = read_config(run_dir)
+    if config is None:
+        raise FileNotFoundError(f"{run_dir}: no config.json (not a trajbench run folder)")
+    path = checkpoint_path(run_dir, checkpoint)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: checkpoint not found")
+    state = load_checkpoint(path)
+    spec = config["spec"]
+    model = build_predictor(spec["predictor"], spec["predictor_config"])
+    model.load_state_dict(state["model"])
+    model.to(device).eval()
+    metrics_path = run_dir / "metrics.json"
+    info = {
+        "run_id": config["run_id"], "spec": spec, "checkpoint": str(path),
+        "epoch": state["epoch"], "best": state.get("best"),
+        "metrics": json.loads(metrics_path.read_text()) if metrics_path.is_file() else None,
+    }
+    return model, info
+
+
+# ---- resolving a spec -----------------------------------------------------------------------
+
+def make_spec(predictor: str, dataset: str, root: str | Path, *, seed: int,
+              options: dict[str, Any] | None = None, overrides: dict[str, Any] | None = None,
+              epochs: int = 50, batch_size: int = 16,
+              lr_milestones: list[float] | None = None, lr_values: list[float] | None = None,
+              mirror: str | None = "fixed", mirror_prob: float = 0.3,
+              val_schedule: str = "auto", limit_train: int | None = None,
+              limit_val: int | None = None, world_size: int = 1) -> RunSpec:
+    """Resolve and check a run: predictor config, layouts, schedules and data fingerprints.
+
+    Raises ValueError for a predictor without trainable parameters, a predictor whose layout
+    differs from the data's, an unknown config key, or a batch not divisible by the world size.
+    Writes nothing.
+    """
+    from trajbench.engine.data import build_adapter, data_fingerprint
+    from trajbench.engine.schedule import (
+        REFERENCE_MILESTONES,
+        REFERENCE_VALUES,
+        PolylineLR,
+        ValSchedule,
+    )
+    from trajbench.features.config import FeatureConfig
+
+    entry = PREDICTORS.get(predictor)
+    try:
+        config = entry.config(**(overrides or {})) if entry.config is not None else None
+    except TypeError as exc:
+        known = ", ".join(f.name for f in dataclasses.fields(entry.config))
+        raise ValueError(f"predictor {predictor!r}: bad --set ({exc}); fields: {known}") from None
+    model = entry.build(config) if config is not None else entry.build()
+    if not any(p.requires_grad for p in model.parameters()):
+        raise ValueError(f"predictor {predictor!r} has no trainable parameters: nothing to "
+                         "train; evaluate it directly instead")
+    if epochs < 1 or batch_size < 1:
+        raise ValueError("epochs and batch size must be >= 1")
+    if batch_size % world_size:
+        raise ValueError(f"global batch size {batch_size} is not divisible by the world size "
+                         f"{world_size}; the per-rank batch is batch_size / world_size")
+    if mirror not in (None, "fixed", "reference"):
+        raise ValueError(f"unknown mirror mode {mirror!r}; use fixed, reference or none")
+    options = dict(options or {})
+    adapter = build_adapter(dataset, options)
+    layouts = {s: adapter.data_format(Path(root), s) for s in ("train", "val")}
+    if layouts["train"] != layouts["val"]:
+        raise ValueError(f"train and val splits differ in layout: {layouts}")
+    layout = layouts["train"]
+    model_layout = getattr(model, "layout", None)
+    if model_layout is not None and model_layout != layout:
+        raise ValueError(f"predictor {predictor!r} needs the {model_layout} layout, but "
+                         f"dataset {dataset!r} at {root} has the {layout} layout")
+    lr = PolylineLR(tuple(lr_milestones or REFERENCE_MILESTONES),
+                    tuple(lr_values or REFERENCE_VALUES))
+    data = {"train": data_fingerprint(adapter, root, "train", limit_train),
+            "val": data_fingerprint(adapter, root, "val", limit_val)}
+    return RunSpec(
+        predictor=predictor,
+        predictor_config=dataclasses.asdict(config) if config is not None else {},
+        dataset=dataset, root=str(Path(root).resolve()), options=options, layout=layout,
+        feature_config=FeatureConfig.for_dataset(layout).to_dict(), data=data, seed=int(seed),
+        epochs=int(epochs), batch_size=int(batch_size), lr=lr.to_dict(), mirror=mirror,
+        mirror_prob=float(mirror_prob),
+        val_schedule=ValSchedule.named(val_schedule, epochs).to_dict(),
+        limit_train=limit_train, limit_val=limit_val, world_size=int(world_size))
