@@ -54,6 +54,11 @@ class DGFNetConfig:
     ffi: bool = True
     sff: bool = True
     tau: float = 5.0
+    # loss weights (paper alpha / beta / lambda; `trajbench.losses.DGFNetLossConfig`), here so
+    # that a table row or ``--set`` can sweep them like any other hyper-parameter
+    loss_reg_coef: float = 0.7
+    loss_cls_coef: float = 0.1
+    loss_first_stage_coef: float = 0.2
 
     def __post_init__(self) -> None:
         if not (self.agent_branch or self.scene_branch):

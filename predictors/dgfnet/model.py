@@ -56,7 +56,11 @@ class DGFNet(Predictor):
     ) -> None:
         super().__init__()
         self.config = cfg = config or DGFNetConfig()
-        self.loss_config = loss_config or DGFNetLossConfig()
+        self.loss_config = loss_config or DGFNetLossConfig(
+            reg_coef=cfg.loss_reg_coef,
+            cls_coef=cfg.loss_cls_coef,
+            first_stage_coef=cfg.loss_first_stage_coef,
+        )
         d = cfg.d_embed
         if cfg.agent_branch:
             self.actor_net_ac = ActorEncoder(cfg.in_actor, d, cfg.n_fpn_scale, cfg.num_groups)

@@ -144,3 +144,9 @@ def test_checkpoint_fusion_switch_reaches_every_layer():
     model = PREDICTORS.get("dgfnet").build(DGFNetConfig(checkpoint_fusion=True))
     assert all(layer.checkpoint_tiles for layer in model.ac_am_fusion.fuse_scene.fusion)
     assert model.num_parameters() == COUNTS["dgfnet"]
+
+
+def test_loss_weights_are_config_overrides():
+    model = PREDICTORS.get("dgfnet").build(loss_reg_coef=0.6, loss_first_stage_coef=0.3)
+    assert (model.loss_config.reg_coef, model.loss_config.first_stage_coef) == (0.6, 0.3)
+    assert model.loss_config.cls_coef == 0.1
