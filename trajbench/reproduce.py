@@ -223,7 +223,8 @@ def _fill_row(spec, row, result, done, jobs, source, setup) -> None:
 
 
 def _per_scenario(job: Job) -> tuple[np.ndarray, np.ndarray]:
-    per = _job_metrics(job)["per_scenario"]
+    metrics = _job_metrics(job)
+    per = metrics[metrics["protocol"]]["per_scenario"]
     return np.asarray(per["scenario_ids"]), np.asarray(per["min_fde_k6"], dtype=np.float64)
 
 

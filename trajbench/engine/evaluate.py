@@ -133,7 +133,8 @@ def evaluate(
     }
     for protocol in PROTOCOLS[layout]:
         metrics[protocol] = score_store(store, truth, protocol=protocol)
-    metrics["metrics"] = metrics[PROTOCOLS[layout][0]]["metrics"]
+    metrics["protocol"] = PROTOCOLS[layout][0]
+    metrics["metrics"] = metrics[metrics["protocol"]]["metrics"]
     metrics["seconds"] = time.perf_counter() - start
     metrics_path = out / "metrics.json"
     atomic_write_text(metrics_path, json.dumps(metrics, indent=1, default=float))
