@@ -45,6 +45,10 @@ def test_every_table_runs_at_a_tiny_size(table, workdir):
         for metric in spec.metrics:
             value = row.mean(metric)
             assert value is not None and value == value and value >= 0, (row.label, metric)
+    if table == "ablation":
+        trained = [r for r in result.rows if r.predictor != "constant_velocity"]
+        assert all(r.learning is not None for r in trained)
+        assert "Learned rows beating the constant-velocity floor" in text
     if table == "efficiency":
         assert (md.parent / f"{table}-synthetic-smoke.png").stat().st_size > 1000
         params = {r.label: r.mean("parameters") for r in result.rows}

@@ -108,8 +108,8 @@ def cmd_ensemble(args: argparse.Namespace) -> int:
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
-    from trajbench.experiments import LEADERBOARDS, SCALES, list_tables, load_table
-    from trajbench.reproduce import ReproduceSetup, plan_commands, reproduce
+    from trajbench.experiments import list_tables, load_table
+    from trajbench.reproduce import plan_commands, reproduce
 
     if args.list:
         for name in list_tables():
@@ -120,16 +120,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
             print(f"{name:<13} {spec.title} [{len(spec.rows)} rows, {spec.seeds} seed(s), "
                   f"{kinds[spec.kind]}; split {spec.split}]")
         return 0
-    scale = SCALES[args.scale].with_(
-        epochs=args.epochs, batch_size=args.batch_size, synthetic_train=args.train_scenes,
-        synthetic_val=args.val_scenes,
-    )
-    setup = ReproduceSetup(
-        dataset=args.dataset, root=Path(args.root) if args.root else None,
-        options=_options(args.option), scale=scale, seeds=args.seeds,
-        workdir=Path(args.workdir), results_dir=Path(args.results or LEADERBOARDS / "results"),
-        progress=not args.no_progress,
-    )
+    setup = _setup(args)
     if args.plan:
         lines = plan_commands(load_table(args.table), setup)
         print("\n".join(lines) if lines else "# every run of this table is finished")
@@ -137,6 +128,56 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     result, md, _ = reproduce(args.table, setup, aggregate_only=args.aggregate)
     print(md.read_text())
     return 0
+
+
+def _setup(args: argparse.Namespace):
+    """The `ReproduceSetup` of the options shared by ``reproduce`` and ``compare``."""
+    from trajbench.experiments import LEADERBOARDS, SCALES
+    from trajbench.reproduce import ReproduceSetup
+
+    scale = SCALES[args.scale].with_(
+        epochs=args.epochs, batch_size=args.batch_size, synthetic_train=args.train_scenes,
+        synthetic_val=args.val_scenes,
+    )
+    return ReproduceSetup(
+        dataset=args.dataset, root=Path(args.root) if args.root else None,
+        options=_options(args.option), scale=scale, seeds=args.seeds,
+        workdir=Path(args.workdir), results_dir=Path(args.results or LEADERBOARDS / "results"),
+        progress=not args.no_progress,
+    )
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from trajbench.compare import compare
+
+    _, md, _ = compare(args.predictors, _setup(args), with_defaults=not args.no_defaults)
+    print(md.read_text())
+    return 0
+
+
+def cmd_new_predictor(args: argparse.Namespace) -> int:
+    from trajbench.template import write_template
+
+    written = write_template(args.name, args.out, force=args.force)
+    for path in written:
+        print(f"wrote {path}")
+    print(f"next: pip install -e {args.out} && trajbench list && pytest {args.out}/tests")
+    return 0
+
+
+def _add_run_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--dataset", default="synthetic")
+    p.add_argument("--root", help="dataset root (synthetic: generated under --workdir)")
+    p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--scale", default="smoke", choices=("smoke", "small", "paper"))
+    p.add_argument("--seeds", type=int, help="seeds per learned row (default: the table's)")
+    p.add_argument("--workdir", default="trajbench-work", help="runs, caches and data")
+    p.add_argument("--results", help="results folder (default: leaderboards/results)")
+    p.add_argument("--epochs", type=int, help="override the scale's epochs")
+    p.add_argument("--batch-size", type=int, help="override the scale's batch size")
+    p.add_argument("--train-scenes", type=int, help="override the synthetic train size")
+    p.add_argument("--val-scenes", type=int, help="override the synthetic val size")
+    p.add_argument("--no-progress", action="store_true")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -188,20 +229,29 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "arguments: the ablation table on the synthetic default at smoke scale.")
     p.add_argument("table", nargs="?", default="ablation")
     p.add_argument("--list", action="store_true", help="list the tables and what each needs")
-    p.add_argument("--dataset", default="synthetic")
-    p.add_argument("--root", help="dataset root (synthetic: generated under --workdir)")
-    p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE")
-    p.add_argument("--scale", default="smoke", choices=("smoke", "small", "paper"))
-    p.add_argument("--seeds", type=int, help="seeds per learned row (default: the table's)")
-    p.add_argument("--workdir", default="trajbench-work", help="runs, caches and data")
-    p.add_argument("--results", help="results folder (default: leaderboards/results)")
     p.add_argument("--plan", action="store_true",
                    help="print one shell command per pending run instead of running")
     p.add_argument("--aggregate", action="store_true",
                    help="only build the table from the runs that are finished")
-    p.add_argument("--epochs", type=int, help="override the scale's epochs")
-    p.add_argument("--batch-size", type=int, help="override the scale's batch size")
-    p.add_argument("--train-scenes", type=int, help="override the synthetic train size")
-    p.add_argument("--val-scenes", type=int, help="override the synthetic val size")
-    p.add_argument("--no-progress", action="store_true")
+    _add_run_options(p)
     p.set_defaults(func=cmd_reproduce)
+
+    p = sub.add_parser(
+        "compare", help="your predictors beside DGFNet and the baselines (same protocol)",
+        description="Trains and evaluates every predictor (resumable), then writes "
+                    "leaderboards/results/compare-<dataset>-<scale>.md and .json: accuracy, "
+                    "parameters, batch-1 latency, and breakdowns by difficulty.")
+    p.add_argument("--predictors", nargs="+", required=True, help="registry names")
+    p.add_argument("--no-defaults", action="store_true",
+                   help="do not add constant_velocity, lanegcn and dgfnet")
+    _add_run_options(p)
+    p.set_defaults(func=cmd_compare)
+
+    p = sub.add_parser("new-predictor", help="write a predictor plugin package to start from",
+                       description="Writes DIR/pyproject.toml (with the trajbench.predictors "
+                                   "entry point), DIR/NAME/__init__.py (config, model, loss), "
+                                   "DIR/tests/test_NAME.py and DIR/README.md.")
+    p.add_argument("name", help="registry name of the new predictor (e.g. my_predictor)")
+    p.add_argument("--out", required=True, help="folder to write the package into")
+    p.add_argument("--force", action="store_true", help="overwrite existing files")
+    p.set_defaults(func=cmd_new_predictor)

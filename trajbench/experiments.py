@@ -59,9 +59,12 @@ class Scale:
 
 
 SCALES = {
+    # smoke: minutes on 2 CPU cores; a short constant-then-decaying LR instead of the 50-epoch
+    # polyline (whose warm-up alone is 5 epochs)
     "smoke": Scale(
         "smoke", epochs=6, synthetic_train=256, synthetic_val=64, limit_train=256, limit_val=64,
-        synthetic_options={"map_radius": 30.0},
+        synthetic_options={"map_radius": 20.0}, lr_milestones=(0, 3, 5),
+        lr_values=(1e-3, 1e-3, 3e-4),
     ),
     "small": Scale(
         "small", epochs=12, synthetic_train=2048, synthetic_val=512, limit_train=20000,

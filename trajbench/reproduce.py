@@ -53,7 +53,7 @@ class ReproduceSetup:
     progress: bool = True
 
 
-def synthetic_root(workdir: Path, scale: Scale) -> Path:
+def synthetic_root(workdir: Path, scale: Scale, progress: bool = True) -> Path:
     """The default synthetic dataset of a scale (AV1 format with maps), generated if missing."""
     from trajbench.datasets.synthetic import generate
 
@@ -64,7 +64,7 @@ def synthetic_root(workdir: Path, scale: Scale) -> Path:
         done = root / f".{split}.done"
         if not done.exists():
             print(f"synthesising {n} {split} scenes into {root}")
-            generate("av1", root, n, seed=SYNTHETIC_SEED, split=split, progress=True)
+            generate("av1", root, n, seed=SYNTHETIC_SEED, split=split, progress=progress)
             done.touch()
     return root
 
@@ -73,7 +73,7 @@ def data_source(setup: ReproduceSetup) -> DataSource:
     """The table's data: the synthetic default (generated on demand) or a given root."""
     options = dict(setup.options or {})
     if setup.dataset == "synthetic" and setup.root is None:
-        root = synthetic_root(setup.workdir, setup.scale)
+        root = synthetic_root(setup.workdir, setup.scale, setup.progress)
         options = {**setup.scale.synthetic_options, **options}
         return DataSource("synthetic", root, options)
     if setup.root is None:
@@ -116,9 +116,12 @@ def plan_commands(spec: TableSpec, setup: ReproduceSetup) -> list[str]:
     return lines
 
 
-def reproduce(table: str | Path, setup: ReproduceSetup, aggregate_only: bool = False):
-    """Run every pending job of `table` (unless `aggregate_only`), then write its results."""
-    spec = load_table(table)
+def reproduce(table: str | Path | TableSpec, setup: ReproduceSetup, aggregate_only: bool = False,
+              finish=None):
+    """Run every pending job of `table` (unless `aggregate_only`), then write its results.
+
+    `finish(spec, jobs, source, result)` may add sections to the result before it is written."""
+    spec = table if isinstance(table, TableSpec) else load_table(table)
     source = data_source(setup)
     jobs = plan(spec, source, setup.scale, setup.workdir, setup.seeds)
     status: dict[Path, str] = {}
@@ -128,6 +131,8 @@ def reproduce(table: str | Path, setup: ReproduceSetup, aggregate_only: bool = F
                   flush=True)
             status[job.run_dir] = run_job(job, source, setup.scale, spec.split, setup.progress)
     result = aggregate(spec, jobs, source, setup, status)
+    if finish is not None:
+        finish(spec, jobs, source, result)
     stem = f"{spec.name}-{setup.dataset}-{setup.scale.name}"
     md, js = write_table(result, Path(setup.results_dir), stem)
     print(f"wrote {md} and {js}")
@@ -188,6 +193,7 @@ def aggregate(spec: TableSpec, jobs: list[Job], source: DataSource, setup: Repro
             result.status = f"pending ({len(done)}/{len(mine)} runs)"
         if done:
             _fill_row(spec, row, result, done, jobs, source, setup)
+            result.learning = _learning(done)
         rows.append(result)
     return TableResult(spec.name, spec.title, list(spec.metrics), rows, _header(spec, source,
                                                                              setup, jobs))
@@ -222,10 +228,26 @@ def _fill_row(spec, row, result, done, jobs, source, setup) -> None:
             result.values["latency_b1_ms"] = [latency]
 
 
-def _per_scenario(job: Job) -> tuple[np.ndarray, np.ndarray]:
+def _learning(done: list[Job], metric: str = "min_fde_k6") -> tuple[float, float] | None:
+    """Mean over the trained jobs of the first and last validated epoch's `metric`."""
+    pairs = []
+    for job in done:
+        path = job.run_dir / "metrics.json"
+        if not job.trains or not path.is_file():
+            continue
+        vals = [h["val"][metric] for h in json.loads(path.read_text()).get("history", [])
+                if h.get("val") and metric in h["val"]]
+        if vals:
+            pairs.append((vals[0], vals[-1]))
+    if not pairs:
+        return None
+    return (float(np.mean([p[0] for p in pairs])), float(np.mean([p[1] for p in pairs])))
+
+
+def _per_scenario(job: Job, key: str = "min_fde_k6") -> tuple[np.ndarray, np.ndarray]:
     metrics = _job_metrics(job)
     per = metrics[metrics["protocol"]]["per_scenario"]
-    return np.asarray(per["scenario_ids"]), np.asarray(per["min_fde_k6"], dtype=np.float64)
+    return np.asarray(per["scenario_ids"]), np.asarray(per[key], dtype=np.float64)
 
 
 def _fill_hard(spec: TableSpec, row, result: RowResult, done: list[Job], jobs: list[Job]) -> None:
@@ -249,9 +271,9 @@ def _fill_hard(spec: TableSpec, row, result: RowResult, done: list[Job], jobs: l
             result.values.setdefault(key, []).append(float(values[idx.numpy()].mean()))
 
 
-def _aligned(job: Job, ids: np.ndarray) -> np.ndarray:
-    """The job's per-scenario minFDE6 in the order of `ids` (every id must be present)."""
-    own_ids, values = _per_scenario(job)
+def _aligned(job: Job, ids: np.ndarray, key: str = "min_fde_k6") -> np.ndarray:
+    """The job's per-scenario `key` in the order of `ids` (every id must be present)."""
+    own_ids, values = _per_scenario(job, key)
     lookup = dict(zip(own_ids.tolist(), values.tolist(), strict=True))
     missing = [i for i in ids.tolist() if i not in lookup]
     if missing:

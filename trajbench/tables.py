@@ -52,6 +52,8 @@ class RowResult:
     published: dict[str, float] = field(default_factory=dict)
     published_source: str | None = None
     status: str = "done"  # "done" | "pending" | "failed: <reason>"
+    #: trained rows: validation minFDE6 after the first and the last epoch (mean over seeds)
+    learning: tuple[float, float] | None = None
 
     def mean(self, metric: str) -> float | None:
         v = self.values.get(metric)
@@ -74,10 +76,13 @@ class TableResult:
     metrics: list[str]
     rows: list[RowResult]
     header: dict[str, Any]
+    #: extra Markdown sections (e.g. breakdowns) and their data, appended to both files
+    sections: list[str] = field(default_factory=list)
+    extra: dict[str, Any] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
         out = {"table": self.table, "title": self.title, "metrics": self.metrics,
-               "header": self.header, "rows": []}
+               "header": self.header, "rows": [], **self.extra}
         for r in self.rows:
             row = asdict(r)
             row["mean"] = {m: r.mean(m) for m in self.metrics}
@@ -101,9 +106,16 @@ def _fmt(value: float | None, metric: str) -> str:
     return f"{value:.3f}"
 
 
+def _with_paper(result: TableResult) -> set[str]:
+    """Metrics for which at least one row has a published value (they get paper/Δ columns)."""
+    return {m for m in result.metrics if any(m in r.published for r in result.rows)}
+
+
 def markdown_rows(result: TableResult) -> list[list[str]]:
-    """One list of cells per row: label, then ours (± std), paper and difference per metric."""
+    """One list of cells per row: label, then ours (± std) and, for metrics with published
+    numbers, the paper's value and the difference; then the learning curve and the status."""
     lines = []
+    with_paper = _with_paper(result)
     for r in result.rows:
         cells = [r.label]
         for m in result.metrics:
@@ -114,7 +126,10 @@ def markdown_rows(result: TableResult) -> list[list[str]]:
             paper = r.published.get(m)
             diff = None if mean is None or paper is None else mean - paper
             sign = "" if diff is None or diff < 0 else "+"
-            cells += [ours, _fmt(paper, m), "-" if diff is None else sign + _fmt(diff, m)]
+            cells.append(ours)
+            if m in with_paper:
+                cells += [_fmt(paper, m), "-" if diff is None else sign + _fmt(diff, m)]
+        cells.append("-" if r.learning is None else f"{r.learning[0]:.2f} → {r.learning[1]:.2f}")
         cells.append(r.status)
         lines.append(cells)
     return lines
@@ -124,10 +139,11 @@ def to_markdown(result: TableResult) -> str:
     """The results file: title, header, warning, table (tabulate, GitHub flavour), sources."""
     h = result.header
     headers = ["row"]
+    with_paper = _with_paper(result)
     for m in result.metrics:
         label = metric_label(m)
-        headers += [f"{label} ours", f"{label} paper", "Δ"]
-    headers.append("status")
+        headers += [f"{label} ours", f"{label} paper", "Δ"] if m in with_paper else [label]
+    headers += ["val minFDE6 first → last epoch", "status"]
     lines = [f"# {result.title}", ""]
     if not h.get("comparable_with_paper"):
         lines += [
@@ -137,6 +153,9 @@ def to_markdown(result: TableResult) -> str:
             "",
         ]
     lines += [f"- **{k}**: {v}" for k, v in h.items() if k not in ("comparable_with_paper",)]
+    floor = floor_summary(result)
+    if floor:
+        lines += ["", floor]
     lines += ["", tabulate(markdown_rows(result), headers=headers, tablefmt="github",
                            disable_numparse=True), ""]
     sources = sorted({(r.label, r.published_source) for r in result.rows if r.published_source})
@@ -144,7 +163,23 @@ def to_markdown(result: TableResult) -> str:
         lines += ["Published numbers:", ""] + [f"- {label}: {src}" for label, src in sources]
         lines.append("")
     lines.append("Ours: mean ± population std over seeds; Δ = ours − paper.")
+    for section in result.sections:
+        lines += ["", section]
     return "\n".join(lines) + "\n"
+
+
+def floor_summary(result: TableResult, metric: str = "min_fde_k6") -> str | None:
+    """How many learned rows beat the constant-velocity floor on `metric` (if both are there)."""
+    floor = next((r for r in result.rows if r.predictor == "constant_velocity"), None)
+    if floor is None or floor.mean(metric) is None:
+        return None
+    learned = [r for r in result.rows if r is not floor and r.mean(metric) is not None]
+    if not learned:
+        return None
+    better = [r.label for r in learned if r.mean(metric) < floor.mean(metric)]
+    text = (f"**Learned rows beating the constant-velocity floor on {metric_label(metric)} "
+            f"({floor.mean(metric):.3f}): {len(better)} of {len(learned)}**")
+    return text + (f" ({', '.join(better)})." if better else ".")
 
 
 def write_table(result: TableResult, out_dir: Path, stem: str) -> tuple[Path, Path]:
