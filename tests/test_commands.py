@@ -63,3 +63,21 @@ def test_ensemble_of_stores(cv_eval, tmp_path):
 def test_ensemble_needs_two_stores(cv_eval, tmp_path):
     with pytest.raises(SystemExit, match="at least two"):
         main(["ensemble", "--predictions", str(cv_eval), "--out", str(tmp_path / "x.parquet")])
+
+
+def test_eval_of_a_training_free_predictor_follows_the_data_horizon(av2_root, tmp_path):
+    """Constant velocity defaults to 30 steps; on AV2 data eval makes it predict 60."""
+    out = tmp_path / "cv-av2"
+    code = main(["eval", "--predictor", "constant_velocity", "--dataset", "av2", "--root",
+                 str(av2_root), "--split", "val", "--out", str(out), "--no-progress"])
+    assert code == 0
+    store = PredictionStore.read(out / "predictions.parquet")
+    assert store.num_steps == 60 and len(store.scenarios()) == 19
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert set(metrics) >= {"av2", "av2_multi"} and metrics["protocol"] == "av2"
+    assert metrics["av2_multi"]["metrics"]["avg_min_fde_k6"] > 0
+
+
+def test_score_needs_a_store_or_a_submission(root):
+    with pytest.raises(SystemExit):
+        main(["score", "--dataset", "synthetic", "--root", str(root)])

@@ -13,7 +13,9 @@ from trajbench.adapter import DatasetConfigError
 from trajbench.registry import DATASETS, PREDICTORS
 
 #: modules that add subcommands: each has ``register(subparsers)`` (imports kept lazy inside)
-COMMAND_MODULES: tuple[str, ...] = ("trajbench.engine.commands", "trajbench.commands")
+COMMAND_MODULES: tuple[str, ...] = ("trajbench.engine.commands", "trajbench.commands",
+                                      "trajbench.plot_commands", "trajbench.submission_commands",
+                                      "trajbench.sim_commands")
 
 EPILOG = """\
 typical session:

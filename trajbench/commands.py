@@ -23,6 +23,24 @@ def store_path(path: str | Path) -> Path:
     return p / "predictions.parquet" if p.is_dir() or not p.suffix else p
 
 
+def _horizon_overrides(predictor: str, overrides: dict, dataset: str, root: str, split: str,
+                       options: dict) -> dict:
+    """A training-free predictor with a ``future_steps`` field predicts the data's horizon
+    (AV1 30, AV2 60 steps) unless ``--set future_steps=...`` says otherwise."""
+    from dataclasses import fields, is_dataclass
+
+    from trajbench.features.config import FeatureConfig
+    from trajbench.registry import DATASETS, PREDICTORS
+
+    config = PREDICTORS.get(predictor).config
+    if "future_steps" in overrides or not (
+        is_dataclass(config) and "future_steps" in {f.name for f in fields(config)}
+    ):
+        return overrides
+    layout = DATASETS.get(dataset).build(**options).data_format(Path(root), split)
+    return {**overrides, "future_steps": FeatureConfig.for_dataset(layout).future_steps}
+
+
 def cmd_eval(args: argparse.Namespace) -> int:
     import torch
 
@@ -50,7 +68,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
         if not (args.predictor and args.dataset and args.root):
             raise SystemExit("error: eval needs --run RUN_DIR, or --predictor, --dataset and "
                              "--root")
-        overrides = _options(args.set)
+        overrides = _horizon_overrides(args.predictor, _options(args.set), args.dataset,
+                                       args.root, args.split, _options(args.option))
         model = PREDICTORS.get(args.predictor).build(**overrides)
         if any(p.requires_grad for p in model.parameters()):
             print(f"note: {args.predictor} is evaluated with untrained (random) weights")
@@ -72,6 +91,8 @@ def cmd_score(args: argparse.Namespace) -> int:
     from trajbench.registry import DATASETS
     from trajbench.scoring import load_ground_truth, score_store
 
+    if args.submission:
+        return _score_submission(args)
     store = PredictionStore.read(store_path(args.predictions))
     adapter = DATASETS.get(args.dataset).build(**_options(args.option))
     split = args.split or store.provenance.split
@@ -89,6 +110,26 @@ def cmd_score(args: argparse.Namespace) -> int:
         atomic_write_text(Path(args.json), text)
         print(f"wrote {args.json}")
     print(json.dumps({"protocol": protocol, **result["metrics"]}, indent=1, default=float))
+    return 0
+
+
+def _score_submission(args: argparse.Namespace) -> int:
+    """``score --submission``: an AV2 parquet / AV1 h5 challenge file against ground truth."""
+    from trajbench.submission.local import score_submission
+
+    if not args.split:
+        raise SystemExit("error: --split is required with --submission (a submission file "
+                         "does not record its split)")
+    result = score_submission(args.submission, args.dataset, Path(args.root), args.split,
+                              _options(args.option), args.protocol, partial=args.partial,
+                              progress=not args.no_progress)
+    if args.json:
+        from trajbench.cache import atomic_write_text
+
+        atomic_write_text(Path(args.json), json.dumps(result, indent=1, default=float))
+        print(f"wrote {args.json}")
+    print(json.dumps({"protocol": result["protocol"], **result["metrics"]}, indent=1,
+                     default=float))
     return 0
 
 
@@ -201,8 +242,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_eval)
 
-    p = sub.add_parser("score", help="metrics of a prediction store against ground truth")
-    p.add_argument("--predictions", required=True, help="a store (.parquet or its folder)")
+    p = sub.add_parser("score", help="metrics of a prediction store or a challenge submission "
+                                     "against ground truth")
+    what = p.add_mutually_exclusive_group(required=True)
+    what.add_argument("--predictions", help="a store (.parquet or its folder)")
+    what.add_argument("--submission", help="an AV2 .parquet / AV1 .h5 challenge submission")
+    p.add_argument("--partial", action="store_true",
+                   help="--submission: score a file that covers only part of the split")
     p.add_argument("--dataset", required=True)
     p.add_argument("--root", required=True)
     p.add_argument("--split", help="default: the store's split")

@@ -1,0 +1,156 @@
+"""AV2 challenge parquet, written and read through av2's own `ChallengeSubmission`.
+
+The file (av2 0.3.6, ``av2.datasets.motion_forecasting.eval.submission``) has one row per
+(scenario, track, world) with ``scenario_id``, ``track_id``, ``probability`` and the 60 city-frame
+``predicted_trajectory_x`` / ``_y``; the probability vector is per scenario, shared by its tracks.
+
+* Single-agent: the focal track only, with its own 6 probabilities. With one track per scenario
+  the file is also what the pre-0.3 (per-track probability) writer produces.
+* Multi-world: every scored track, each carrying the focal track's probabilities.
+
+**Tied probabilities.** ``ChallengeSubmission.from_parquet`` sorts all rows by probability with
+pandas' default (unstable) sort and regroups them per track, so worlds of *equal* probability
+can come back in a different order for different tracks: a multi-world submission with ties is
+then scored with mismatched worlds (reproduced with av2 0.3.6). `write_av2` notes such scenarios;
+``break_ties=True`` adds ``TIE_EPS * (K - 1 - rank)`` to each tied vector (rank = stable
+descending order) and renormalises, which keeps the order and changes scores by ~1e-9.
+`read_av2` reads the rows in file order instead, and so never mismatches worlds.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+from av2.datasets.motion_forecasting.eval.submission import (
+    SUBMISSION_COL_NAMES,
+    ChallengeSubmission,
+)
+
+from trajbench.cache import _durable_replace, temp_path
+from trajbench.predictions import PredictionStore
+from trajbench.submission.check import HORIZON, SubmissionPlan
+from trajbench.submission.problems import Problem, raise_if_any
+
+#: size of the tie-breaking offsets (see the module docstring)
+TIE_EPS = 1e-9
+
+#: scenario id -> (world probabilities [K], {track id: [K, 60, 2] city frame})
+Predictions = dict[str, tuple[np.ndarray, dict[str, np.ndarray]]]
+
+
+def has_ties(probs: np.ndarray) -> bool:
+    """True when some of the ``[K]`` probabilities are equal."""
+    return len(np.unique(probs)) < len(probs)
+
+
+def break_ties(probs: np.ndarray, eps: float = TIE_EPS) -> np.ndarray:
+    """``[K]`` probabilities with ties broken by order of appearance, summing to 1."""
+    if not has_ties(probs):
+        return probs
+    rank = np.empty(len(probs), dtype=np.int64)
+    rank[np.argsort(-probs, kind="stable")] = np.arange(len(probs))
+    out = probs + eps * (len(probs) - 1 - rank)
+    return out / out.sum()
+
+
+def challenge_predictions(store: PredictionStore, plan: SubmissionPlan,
+                          tie_break: bool = False) -> tuple[Predictions, int]:
+    """The `ChallengeSubmission` mapping of a plan's rows, and the number of tied scenarios."""
+    preds: Predictions = {}
+    ties = 0
+    for r, pr in zip(plan.rows.tolist(), plan.prob_rows.tolist(), strict=True):
+        sid = str(store.scenario_ids[r])
+        if sid not in preds:
+            p = np.array(store.probs[pr], dtype=np.float64)
+            ties += has_ties(p)
+            preds[sid] = (break_ties(p) if tie_break else p, {})
+        preds[sid][1][str(store.track_ids[r])] = np.array(store.trajs[r], dtype=np.float64)
+    return preds, ties
+
+
+def write_av2(store: PredictionStore, plan: SubmissionPlan, out: str | Path,
+              tie_break: bool = False) -> list[str]:
+    """Write the plan's rows as an AV2 challenge parquet at `out` (atomic); returns notes."""
+    preds, ties = challenge_predictions(store, plan, tie_break)
+    submission = ChallengeSubmission(predictions=preds)  # av2's own checks, once more
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = temp_path(out)
+    try:
+        submission.to_parquet(tmp)
+        _durable_replace(tmp, out)
+    finally:
+        if tmp.exists():
+            os.unlink(tmp)
+    notes = list(plan.notes)
+    if ties and plan.multi_world:
+        how = ("broken by +1e-9 offsets" if tie_break else
+               "av2's from_parquet may pair such worlds differently across tracks; pass "
+               "--break-ties to avoid it")
+        notes.append(f"{ties} scenario(s) have tied world probabilities ({how})")
+    return notes
+
+
+def read_av2(path: str | Path) -> Predictions:
+    """Read an AV2 challenge parquet **in file row order** (worlds as written).
+
+    Checks what `ChallengeSubmission` checks (trajectories ``[K, 60, 2]``, probabilities summing
+    to 1) plus the columns and the same probabilities (so the same K) for every track of a
+    scenario. Raises `SubmissionError` naming scenario and track.
+    """
+    path = Path(path)
+    try:
+        table = pq.read_table(path)
+    except (pa.ArrowException, OSError) as exc:
+        if isinstance(exc, FileNotFoundError):
+            raise
+        raise ValueError(f"{path}: not a readable parquet file ({exc})") from exc
+    missing = [c for c in SUBMISSION_COL_NAMES if c not in table.column_names]
+    if missing:
+        raise ValueError(f"{path}: not an AV2 submission (no column {', '.join(missing)})")
+    sids = table.column("scenario_id").to_pylist()
+    tids = table.column("track_id").to_pylist()
+    probs = table.column("probability").to_numpy().astype(np.float64)
+    steps = HORIZON["av2"]
+    coords = []
+    bad = np.zeros(len(sids), dtype=bool)
+    for name in ("predicted_trajectory_x", "predicted_trajectory_y"):
+        col = table.column(name).combine_chunks()
+        lens = pc.fill_null(pc.list_value_length(col), 0).to_numpy(zero_copy_only=False)
+        bad |= lens != steps
+        coords.append(col)
+    problems: list[Problem] = []
+    for s, t in dict.fromkeys((sids[i], tids[i]) for i in np.flatnonzero(bad).tolist()):
+        problems.append(Problem(str(s), str(t), f"trajectories must have {steps} steps"))
+    raise_if_any(str(path), problems)
+    xy = np.stack([c.flatten().to_numpy(zero_copy_only=False).astype(np.float64).reshape(
+        len(sids), steps) for c in coords], axis=-1)  # [rows, 60, 2]
+    groups: dict[str, dict[str, list[int]]] = {}
+    for i, (s, t) in enumerate(zip(sids, tids, strict=True)):
+        groups.setdefault(str(s), {}).setdefault(str(t), []).append(i)
+    out: Predictions = {}
+    for sid, tracks in groups.items():
+        world_p: np.ndarray | None = None
+        trajs: dict[str, np.ndarray] = {}
+        for tid, idx in tracks.items():
+            p = probs[idx]
+            if world_p is None:
+                world_p = p
+            elif len(p) != len(world_p) or not np.array_equal(p, world_p):
+                problems.append(Problem(sid, tid, f"probabilities {p.round(6).tolist()} differ "
+                                                  f"from the scenario's {world_p.round(6)}"))
+                continue
+            trajs[tid] = xy[idx]
+        assert world_p is not None
+        if not np.all(np.isfinite(world_p)) or np.any(world_p < 0) or not np.isclose(
+                1.0, world_p.sum()):
+            problems.append(Problem(sid, "*", f"probabilities {world_p.round(6).tolist()} are "
+                                              f"not a distribution (sum {world_p.sum():.6g})"))
+        out[sid] = (world_p, trajs)
+    raise_if_any(str(path), problems)
+    return out
