@@ -40,3 +40,9 @@ def test_compare_end_to_end(tmp_path):
     assert bins and all(v >= 0 for v in bins.values())
     md = (tmp_path / "results" / "compare-synthetic-smoke.md").read_text()
     assert "minFDE6 by difficulty" in md and "hardest scenes" in md
+    assert data["scene_plots"] == ["compare-synthetic-smoke-scene-0.png",
+                                   "compare-synthetic-smoke-scene-1.png"]
+    for name in data["scene_plots"]:
+        png = tmp_path / "results" / name
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+        assert f"]({name})" in md

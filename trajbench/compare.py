@@ -10,7 +10,9 @@ loses:
 * **hardest scenes**: mean minFDE6 over the top 1-5 % of scenes ranked by that same
   constant-velocity error (oracle-free, so no model is favoured by regression to the mean).
 
-Written to ``leaderboards/results/compare-<dataset>-<scale>.md`` and ``.json``.
+Written to ``leaderboards/results/compare-<dataset>-<scale>.md`` and ``.json``, with
+side-by-side scene plots of the same scenes (the hardest by constant-velocity error) for every
+predictor, ``compare-<dataset>-<scale>-scene-<i>.png``.
 """
 
 from __future__ import annotations
@@ -118,7 +120,43 @@ def _hardest(by_row: dict[str, list[Job]]) -> dict:
     return {"ranked_by": "cv_fde", "sizes": sizes, "rows": rows}
 
 
+def scene_plots(spec: TableSpec, jobs: list[Job], source, result: TableResult,
+                setup: ReproduceSetup, n_scenes: int = 2) -> None:
+    """Plot the `n_scenes` hardest scenes (by constant-velocity error) with every finished row's
+    predictions side by side; adds the figure links to the Markdown."""
+    from trajbench.plots import load_scenario, plot_scene
+    from trajbench.predictions import PredictionStore
+    from trajbench.registry import DATASETS
+
+    done = [(row.label, next(j for j in jobs if j.serves(row))) for row in spec.rows]
+    done = [(label, job) for label, job in done if _job_metrics(job)]
+    hard = result.extra.get("hardest_by_cv_error")
+    if not done or not hard:
+        return
+    metrics = _job_metrics(done[0][1])
+    per = metrics[metrics["protocol"]]["per_scenario"]
+    order = np.argsort(-np.asarray(per["cv_fde"], dtype=np.float64), kind="stable")
+    ids = [str(per["scenario_ids"][i]) for i in order[:n_scenes]]
+    stores = [PredictionStore.read(job.store) for _, job in done]
+    adapter = DATASETS.get(source.dataset).build(**source.options)
+    stem = f"{spec.name}-{setup.dataset}-{setup.scale.name}"
+    links = []
+    for i, scenario in enumerate(ids):
+        scene = load_scenario(adapter, source.root, spec.split, scenario, progress=False)
+        out = plot_scene(scene, stores, setup.results_dir / f"{stem}-scene-{i}.png",
+                         labels=[label for label, _ in done], tracks="focal")
+        links.append(f"![{scenario}]({out.name})")
+    result.extra["scene_plots"] = [f"{stem}-scene-{i}.png" for i in range(len(ids))]
+    result.sections.append("## The same scenes, side by side (hardest by constant-velocity "
+                           "error)\n\n" + "\n\n".join(links))
+
+
 def compare(predictors: Sequence[str], setup: ReproduceSetup, with_defaults: bool = True):
     """Train and evaluate every pending row, write the comparison; returns (result, md, json)."""
     spec = compare_spec(predictors, with_defaults)
-    return reproduce(spec, setup, finish=lambda s, jobs, _src, res: breakdowns(s, jobs, res))
+
+    def finish(spec, jobs, source, result):
+        breakdowns(spec, jobs, result)
+        scene_plots(spec, jobs, source, result, setup)
+
+    return reproduce(spec, setup, finish=finish)
