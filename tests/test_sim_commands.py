@@ -114,3 +114,29 @@ def test_trained_dgfnet_run_on_synthetic_av1(tmp_path, capsys):
     with pytest.raises(SystemExit, match="is a dgfnet_scene_base run, not lanegcn"):
         main(["closed-loop", "--run", str(tmp_path / "run"), "--predictor", "lanegcn", "--out",
               str(Path(tmp_path / "x"))])
+
+
+#: DGFNet at the AV2 sizes of Appendix C (48 observed / 60 future steps, 4 FPN scales)
+AV2_SIZES = {"in_actor": 14, "in_lane": 16, "in_lane_sc": 14, "t_obs": 48, "t_fut": 60,
+             "n_fpn_scale": 4}
+
+
+def test_trained_dgfnet_smoke_run_on_real_av2(av2_root, tmp_path, capsys):
+    """A `dgfnet` smoke run trained on synthetic AV2 data drives the real AV2 samples."""
+    from trajbench.datasets.synthetic import generate
+
+    data = tmp_path / "data"
+    generate("av2", data, 4, seed=2, split="train", progress=False)
+    generate("av2", data, 2, seed=2, split="val", progress=False)
+    sets = [a for k, v in AV2_SIZES.items() for a in ("--set", f"{k}={v}")]
+    assert main(["train", "--predictor", "dgfnet", "--dataset", "synthetic", "--root", str(data),
+                 "--seed", "0", "--epochs", "1", "--batch-size", "2", "--out",
+                 str(tmp_path / "run"), "--threads", "1", "--no-progress", *sets]) == 0
+    capsys.readouterr()
+    out = tmp_path / "cl"
+    rc, text, _ = _run(["--run", str(tmp_path / "run"), "--dataset", "av2", "--root",
+                        str(av2_root), "--limit", "2", "--out", str(out)], capsys)
+    assert rc == 0 and "all (2)" in text
+    result = json.loads((out / "closed_loop.json").read_text())
+    assert result["aggregate"]["num_scenarios"] == 2 and not result["failures"]
+    assert math.isfinite(result["aggregate"]["ade"]) and result["aggregate"]["ade"] > 0
