@@ -79,7 +79,7 @@ def temp_path(path: Path) -> Path:
     return path.with_name(f".{path.name}.tmp-{os.getpid()}")
 
 
-def _durable_replace(tmp: Path, path: Path) -> None:
+def durable_replace(tmp: Path, path: Path) -> None:
     """fsync `tmp`, rename it to `path`, fsync the folder: a crash leaves old or new, never half."""
     with open(tmp, "rb") as f:
         os.fsync(f.fileno())
@@ -106,7 +106,7 @@ def remove_stale_temp_files(folder: Path) -> None:
 def atomic_write_text(path: Path, text: str) -> None:
     tmp = temp_path(path)
     tmp.write_text(text)
-    _durable_replace(tmp, path)
+    durable_replace(tmp, path)
 
 
 def write_shard(
@@ -133,7 +133,7 @@ def write_shard(
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = temp_path(path)
     save_file(tensors, str(tmp), metadata=metadata)
-    _durable_replace(tmp, path)
+    durable_replace(tmp, path)
 
 
 _DTYPES = {"F64": np.float64, "F32": np.float32, "F16": np.float16, "I64": np.int64,

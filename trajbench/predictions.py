@@ -41,7 +41,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
 
-from trajbench.cache import _durable_replace, temp_path
+from trajbench.cache import durable_replace, temp_path
 from trajbench.scene import TrackCategory
 
 FORMAT = "trajbench-predictions"
@@ -403,7 +403,7 @@ class PredictionStore:
         tmp = temp_path(path)
         try:
             pq.write_table(self.to_arrow(), tmp, compression="zstd")
-            _durable_replace(tmp, path)
+            durable_replace(tmp, path)
         finally:
             tmp.unlink(missing_ok=True)
         return path

@@ -42,7 +42,7 @@ from typing import Any
 
 import torch
 
-from trajbench.cache import _durable_replace, atomic_write_text, temp_path
+from trajbench.cache import atomic_write_text, durable_replace, temp_path
 from trajbench.registry import PREDICTORS
 
 SPEC_FORMAT = "trajbench-run/1"
@@ -211,13 +211,13 @@ def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
     path = Path(path)
     tmp = temp_path(path)
     torch.save(state, tmp)
-    _durable_replace(tmp, path)
+    durable_replace(tmp, path)
 
 
 def copy_durable(src: Path, dst: Path) -> None:
     tmp = temp_path(Path(dst))
     shutil.copyfile(src, tmp)
-    _durable_replace(tmp, Path(dst))
+    durable_replace(tmp, Path(dst))
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:

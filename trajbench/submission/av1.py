@@ -20,7 +20,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from trajbench.cache import _durable_replace, temp_path
+from trajbench.cache import durable_replace, temp_path
 from trajbench.predictions import PredictionStore
 from trajbench.submission.check import HORIZON, SubmissionPlan
 
@@ -79,7 +79,7 @@ def write_av1(store: PredictionStore, plan: SubmissionPlan, out: str | Path,
     try:
         with h5py.File(tmp, "w") as f:
             f.create_dataset(DATASET, data=data, compression="gzip", compression_opts=9)
-        _durable_replace(tmp, out)
+        durable_replace(tmp, out)
     finally:
         if tmp.exists():
             os.unlink(tmp)

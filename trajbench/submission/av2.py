@@ -31,7 +31,7 @@ from av2.datasets.motion_forecasting.eval.submission import (
     ChallengeSubmission,
 )
 
-from trajbench.cache import _durable_replace, temp_path
+from trajbench.cache import durable_replace, temp_path
 from trajbench.predictions import PredictionStore
 from trajbench.submission.check import HORIZON, SubmissionPlan
 from trajbench.submission.problems import Problem, raise_if_any
@@ -83,7 +83,7 @@ def write_av2(store: PredictionStore, plan: SubmissionPlan, out: str | Path,
     tmp = temp_path(out)
     try:
         submission.to_parquet(tmp)
-        _durable_replace(tmp, out)
+        durable_replace(tmp, out)
     finally:
         if tmp.exists():
             os.unlink(tmp)
