@@ -1,4 +1,5 @@
-"""Shared fixtures: the real sample-data folder (``../shared/data`` beside the repository)."""
+"""Shared fixtures: the real sample-data folder (``../shared/data`` beside the repository) and
+ground truths of it and of a small synthetic split."""
 
 from __future__ import annotations
 
@@ -26,3 +27,34 @@ def av2_root(shared_data: Path) -> Path:
     if not (root / "val").is_dir():
         pytest.skip(f"AV2 samples not found under {root}")
     return root
+
+
+@pytest.fixture(scope="module")
+def synth_root(tmp_path_factory) -> Path:
+    """Six synthetic AV1-format val scenes (seed 11)."""
+    from trajbench.datasets.synthetic import generate
+
+    root = tmp_path_factory.mktemp("synth") / "raw"
+    generate("av1", root, 6, seed=11, split="val", progress=False)
+    return root
+
+
+@pytest.fixture(scope="module")
+def synth_gt(synth_root):
+    """``(GroundTruth, failures)`` of every track of `synth_root`."""
+    from trajbench.datasets.synthetic_source import SyntheticAdapter
+    from trajbench.ground_truth import load_ground_truth
+
+    return load_ground_truth(SyntheticAdapter(), synth_root, "val", tracks="all", progress=False)
+
+
+@pytest.fixture(scope="module")
+def av2_gt(av2_root):
+    """The scored tracks' ground truth of the 19 real AV2 val samples."""
+    from trajbench.datasets.argoverse2 import Av2Adapter
+    from trajbench.ground_truth import load_ground_truth
+
+    gt, failures = load_ground_truth(Av2Adapter(), av2_root, "val", tracks="scored",
+                                     progress=False)
+    assert failures == []
+    return gt

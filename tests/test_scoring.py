@@ -1,157 +1,30 @@
-"""Ground truth, scores of prediction stores (AV1 / AV2 / AV2 multi-world) and store ensembles."""
+"""Scores of prediction stores (AV1 / AV2 / AV2 multi-world) against the official definitions."""
 
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from stores import noisy_store, oracle_store
 
-from trajbench.adapter import DatasetAdapter
 from trajbench.batch import SceneDataset, collate_scenes
-from trajbench.datasets.synthetic import generate
 from trajbench.datasets.synthetic_source import SyntheticAdapter
 from trajbench.forecast import forecast_to_city
 from trajbench.metrics import displacement_metrics, hardest_subsets, world_metrics
 from trajbench.predictions import PredictionStore, Provenance
 from trajbench.preprocess import preprocess
 from trajbench.registry import PREDICTORS
-from trajbench.scene import SceneError, TrackCategory
-from trajbench.scoring import ensemble_stores, load_ground_truth, score_store
-
-K = 6
-
-
-# --- fixtures ----------------------------------------------------------------------------------
-
-
-@pytest.fixture(scope="module")
-def synth_root(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("synth") / "raw"
-    generate("av1", root, 6, seed=11, split="val", progress=False)
-    return root
-
-
-@pytest.fixture(scope="module")
-def synth_gt(synth_root):
-    return load_ground_truth(SyntheticAdapter(), synth_root, "val", tracks="all", progress=False)
-
-
-@pytest.fixture(scope="module")
-def av2_gt(av2_root):
-    from trajbench.datasets.argoverse2 import Av2Adapter
-
-    gt, failures = load_ground_truth(Av2Adapter(), av2_root, "val", tracks="scored",
-                                     progress=False)
-    assert failures == []
-    return gt
-
-
-def _oracle_store(gt, seed: int = 0, offset: float = 5.0, dataset: str = "av2",
-                  **prov) -> PredictionStore:
-    """Mode 0 = the truth (most probable), modes 1.. = the truth shifted by >= `offset` m."""
-    rng = np.random.default_rng(seed)
-    r = len(gt)
-    angle = rng.uniform(0, 2 * np.pi, size=(r, K - 1))
-    radius = offset + rng.uniform(0, 3, size=(r, K - 1))
-    shift = np.zeros((r, K, 1, 2))
-    shift[:, 1:, 0] = np.stack([np.cos(angle), np.sin(angle)], -1) * radius[..., None]
-    trajs = gt.future[:, None] + shift
-    probs = rng.dirichlet(np.ones(K), r)
-    probs[:, 0] += 1.0
-    probs /= probs.sum(1, keepdims=True)
-    return PredictionStore(gt.scenario_ids, gt.track_ids, gt.categories, trajs, probs,
-                           Provenance(dataset, "val", "oracle", **prov))
-
-
-def _noisy_store(gt, seed: int, scale: float = 2.0) -> PredictionStore:
-    rng = np.random.default_rng(seed)
-    r, t = gt.future.shape[:2]
-    drift = rng.normal(size=(r, K, 1, 2)) * scale * np.linspace(0, 1, t)[None, None, :, None]
-    trajs = gt.future[:, None] + drift + rng.normal(size=(r, K, t, 2)) * 0.1
-    probs = rng.dirichlet(np.ones(K), r)
-    return PredictionStore(gt.scenario_ids, gt.track_ids, gt.categories, trajs, probs,
-                           Provenance("av2", "val", f"noisy{seed}", run_id=str(seed)))
-
-
-# --- ground truth ----------------------------------------------------------------------------
-
-
-def test_ground_truth_from_synthetic(synth_root, synth_gt):
-    gt, failures = synth_gt
-    assert failures == []
-    assert gt.future.shape[1:] == (30, 2) and gt.history.shape[1:] == (20, 2)
-    assert gt.scenarios().tolist() == sorted(str(i) for i in range(1, 7))
-    assert (gt.categories == TrackCategory.FOCAL).sum() == 6
-    adapter = SyntheticAdapter()
-    scene = adapter.load(adapter.scenario_files(synth_root, "val")[0], "val")
-    rows = np.flatnonzero(gt.scenario_ids == scene.meta.scenario_id)
-    assert gt.track_ids[rows].tolist() == list(scene.tracks.ids)  # the scene's track order
-    np.testing.assert_array_equal(gt.future[rows], scene.tracks.positions[:, 20:])
-    np.testing.assert_array_equal(gt.valid[rows], scene.tracks.valid[:, 20:])
-    assert gt.cities[scene.meta.scenario_id] == scene.meta.city
-    focal = rows[scene.focal_index]
-    np.testing.assert_array_equal(gt.observed_last[focal], scene.tracks.positions[
-        scene.focal_index, 19])
-
-    sub, _ = load_ground_truth(adapter, synth_root, "val", scenario_ids=["2", "5"],
-                               tracks="focal", progress=False)
-    assert sub.scenario_ids.tolist() == ["2", "5"]
-    assert (sub.categories == TrackCategory.FOCAL).all()
-
-
-class _FlakyAdapter(DatasetAdapter):
-    """Synthetic data where one file raises SceneError and another an unexpected error."""
-
-    name = "flaky"
-    observed_steps, future_steps = 20, 30
-
-    def __init__(self) -> None:
-        self.inner = SyntheticAdapter()
-
-    def scenario_files(self, root, split):
-        return self.inner.scenario_files(root, split)
-
-    def load(self, path, split):
-        if path.stem == "2":
-            raise SceneError(path, "missing focal track")
-        if path.stem == "4":
-            raise KeyError("TIMESTAMP")
-        return self.inner.load(path, split)
-
-
-def test_failed_scenarios_are_reported_and_skipped(synth_root):
-    gt, failures = load_ground_truth(_FlakyAdapter(), synth_root, "val", progress=False)
-    assert gt.scenarios().tolist() == ["1", "3", "5", "6"]
-    assert [Path(f["source"]).stem for f in failures] == ["2", "4"]
-    assert failures[0]["reason"] == "missing focal track"
-    assert failures[1]["reason"].startswith("unexpected KeyError")
-
-
-def test_ground_truth_from_real_av2(av2_root, av2_gt):
-    gt = av2_gt
-    assert len(gt.scenarios()) == 19 and gt.num_steps == 60
-    assert (gt.categories == TrackCategory.FOCAL).sum() == 19
-    assert (gt.categories >= TrackCategory.SCORED).all()
-    assert gt.valid.all()  # AV2 focal / scored tracks cover the whole window
-    assert len(set(gt.cities.values())) == 6
-
-
-def test_test_split_is_a_clear_error(av2_root):
-    from trajbench.datasets.argoverse2 import Av2Adapter
-
-    with pytest.raises(ValueError, match="no future steps"):
-        load_ground_truth(Av2Adapter(), av2_root, "test", progress=False)
-
+from trajbench.scene import TrackCategory
+from trajbench.scoring import score_store
 
 # --- scores ----------------------------------------------------------------------------------
 
 
 @pytest.mark.parametrize("protocol", ["av1", "av2"])
 def test_oracle_store_scores_zero(av2_gt, protocol):
-    store = _oracle_store(av2_gt)
+    store = oracle_store(av2_gt)
     res = score_store(store, av2_gt, protocol)
     m = res["metrics"]
     assert res["num_scenarios"] == m["n"] == 19
@@ -169,7 +42,7 @@ def test_oracle_store_scores_zero(av2_gt, protocol):
 
 
 def test_score_equals_metric_core(av2_gt):
-    store = _noisy_store(av2_gt, seed=3)
+    store = noisy_store(av2_gt, seed=3)
     res = score_store(store, av2_gt, "av1", groups=())
     focal = store.focal()
     gt_rows = np.flatnonzero(av2_gt.categories == TrackCategory.FOCAL)
@@ -187,7 +60,7 @@ def test_score_equals_metric_core(av2_gt):
 def test_av2_single_agent_matches_av2_api(av2_gt):
     from av2.datasets.motion_forecasting.eval import metrics as av2m
 
-    store = _noisy_store(av2_gt, seed=5)
+    store = noisy_store(av2_gt, seed=5)
     res = score_store(store, av2_gt, "av2")
     focal = store.focal()
     gt_rows = np.flatnonzero(av2_gt.categories == TrackCategory.FOCAL)
@@ -214,7 +87,7 @@ def test_av2_single_agent_matches_av2_api(av2_gt):
 def test_multi_world_matches_av2_api(av2_gt):
     from av2.datasets.motion_forecasting.eval import metrics as av2m
 
-    store = _noisy_store(av2_gt, seed=7)
+    store = noisy_store(av2_gt, seed=7)
     res = score_store(store, av2_gt, "av2_multi", k=(6,))
     per = res["per_scenario"]
     assert per["scenario_ids"] == av2_gt.scenarios().tolist()
@@ -237,13 +110,13 @@ def test_multi_world_matches_av2_api(av2_gt):
     pooled = np.sum(np.array(per["actor_mr_k6"]) * per["num_scored"]) / sum(per["num_scored"])
     assert res["metrics"]["actor_mr_pooled_k6"] == pytest.approx(pooled, rel=1e-12)
 
-    oracle = score_store(_oracle_store(av2_gt), av2_gt, "av2_multi")["metrics"]
+    oracle = score_store(oracle_store(av2_gt), av2_gt, "av2_multi")["metrics"]
     assert oracle["avg_min_fde_k6"] == 0.0 and oracle["actor_mr_k6"] == 0.0
     assert oracle["avg_min_fde_k1"] == 0.0  # mode 0 is the most probable world
 
 
 def test_world_budget_keeps_the_most_probable_worlds(av2_gt):
-    store = _noisy_store(av2_gt, seed=9)
+    store = noisy_store(av2_gt, seed=9)
     res = score_store(store, av2_gt, "av2_multi", k=(2,), groups=())
     pad = store.padded(av2_gt.scenarios())
     focal_rows = pad.rows[pad.categories == TrackCategory.FOCAL]
@@ -259,7 +132,7 @@ def test_world_budget_keeps_the_most_probable_worlds(av2_gt):
 
 
 def test_missing_predictions(av2_gt):
-    store = _oracle_store(av2_gt)
+    store = oracle_store(av2_gt)
     gone = store.scenarios()[:2]
     keep = ~((store.categories == TrackCategory.FOCAL) & np.isin(store.scenario_ids, gone))
     partial = store.take(keep)
@@ -331,85 +204,10 @@ def test_end_to_end_synthetic_constant_velocity(synth_root, synth_gt, tmp_path):
     assert len(subsets[50]) == 3
 
 
-# --- ensembles -------------------------------------------------------------------------------
-
-
-def test_ensemble_of_two_copies_gives_the_modes_back(av2_gt):
-    store = _noisy_store(av2_gt, seed=1, scale=10.0)
-    copy = PredictionStore(store.scenario_ids, store.track_ids, store.categories,
-                           store.trajs.copy(), store.probs.copy(),
-                           Provenance("av2", "val", "noisy1", run_id="again"))
-    ens = ensemble_stores([store, copy], k=K)
-    assert ens.keys().tolist() == store.keys().tolist()
-    np.testing.assert_allclose(ens.probs.sum(1), 1.0, atol=1e-12)
-    order = np.argsort(-store.probs, axis=1, kind="stable")
-    want = np.take_along_axis(store.trajs, order[..., None, None], 1)
-    np.testing.assert_allclose(ens.trajs, want, atol=1e-9)
-    np.testing.assert_allclose(ens.probs, np.take_along_axis(store.probs, order, 1), atol=1e-12)
-    assert ens.provenance.predictor == "ensemble"
-    assert [m["run_id"] for m in ens.provenance.extra["members"]] == ["1", "again"]
-
-    worlds = ensemble_stores([store, copy], multi_world=True)
-    np.testing.assert_allclose(worlds.probs.sum(1), 1.0, atol=1e-12)
-    rows = np.flatnonzero(store.scenario_ids == store.scenarios()[0])
-    focal = rows[store.categories[rows] == TrackCategory.FOCAL][0]
-    order = np.argsort(-store.probs[focal], kind="stable")
-    np.testing.assert_allclose(worlds.trajs[rows], store.trajs[rows][:, order], atol=1e-9)
-    np.testing.assert_array_equal(worlds.probs[rows], worlds.probs[rows[:1]].repeat(len(rows), 0))
-    assert score_store(worlds, av2_gt, "av2_multi")["metrics"]["avg_min_fde_k6"] == \
-        pytest.approx(score_store(store, av2_gt, "av2_multi")["metrics"]["avg_min_fde_k6"])
-
-
-def test_ensemble_aligns_row_order_and_refuses_mismatches(av2_gt):
-    a = _noisy_store(av2_gt, seed=1)
-    b = _noisy_store(av2_gt, seed=2)
-    perm = np.random.default_rng(0).permutation(len(b))
-    shuffled = b.take(perm)  # same rows, other order inside the scenarios
-    e1, e2 = ensemble_stores([a, b]), ensemble_stores([a, shuffled])
-    assert e1.trajs.tobytes() == e2.trajs.tobytes()
-
-    with pytest.raises(ValueError, match="different splits"):
-        ensemble_stores([a, PredictionStore(b.scenario_ids, b.track_ids, b.categories, b.trajs,
-                                            b.probs, Provenance("av2", "train", "x"))])
-    with pytest.raises(ValueError, match="other scenarios"):
-        ensemble_stores([a, b.select(scenario_ids=b.scenarios()[1:])])
-    with pytest.raises(ValueError, match=r"other \(scenario, track\) rows"):
-        ensemble_stores([a, b.focal()])
-    with pytest.raises(ValueError, match=r"\[K, T, 2\]"):
-        ensemble_stores([a, _fewer_modes(b)])
-
-
-def _fewer_modes(store: PredictionStore) -> PredictionStore:
-    probs = store.probs[:, :3] / store.probs[:, :3].sum(1, keepdims=True)
-    return PredictionStore(store.scenario_ids, store.track_ids, store.categories,
-                           store.trajs[:, :3].copy(), probs, store.provenance)
-
-
 def test_chunking_changes_no_result(av2_gt, monkeypatch):
     import trajbench.scoring as scoring
 
-    a, b = _noisy_store(av2_gt, seed=1), _noisy_store(av2_gt, seed=2)
+    a = noisy_store(av2_gt, seed=1)
     whole = score_store(a, av2_gt, "av2_multi")
-    worlds = ensemble_stores([a, b], multi_world=True)
-    tracks = ensemble_stores([a, b])
     monkeypatch.setattr(scoring, "WORLD_CHUNK", 4)
-    monkeypatch.setattr(scoring, "ENSEMBLE_CHUNK_ROWS", 7)
     assert score_store(a, av2_gt, "av2_multi")["per_scenario"] == whole["per_scenario"]
-    assert ensemble_stores([a, b], multi_world=True).trajs.tobytes() == worlds.trajs.tobytes()
-    assert ensemble_stores([a, b]).trajs.tobytes() == tracks.trajs.tobytes()
-
-
-def test_oracle_and_ensemble_on_synthetic(synth_gt):
-    """The same checks without the shared samples (synthetic AV1: the focal track is scored)."""
-    gt = synth_gt[0].select("focal")
-    oracle = _oracle_store(gt, dataset="synthetic")
-    for protocol, key in (("av1", "min_fde_k6"), ("av2", "min_fde_k1"),
-                          ("av2_multi", "avg_min_fde_k6")):
-        res = score_store(oracle, gt, protocol)
-        assert res["metrics"][key] == 0.0 and res["num_scenarios"] == 6, protocol
-    twice = ensemble_stores([oracle, oracle])
-    order = np.argsort(-oracle.probs, axis=1, kind="stable")
-    np.testing.assert_allclose(twice.trajs, np.take_along_axis(
-        oracle.trajs, order[..., None, None], 1), atol=1e-9)
-    np.testing.assert_allclose(twice.probs.sum(1), 1.0, atol=1e-12)
-    assert score_store(twice, gt, "av1")["metrics"]["min_fde_k6"] == pytest.approx(0, abs=1e-9)

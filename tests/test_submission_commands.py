@@ -10,8 +10,9 @@ from av2.datasets.motion_forecasting.eval.submission import ChallengeSubmission
 
 from trajbench.cli import main
 from trajbench.datasets.argoverse2 import Av2Adapter
+from trajbench.ground_truth import load_ground_truth
 from trajbench.predictions import PredictionStore, Provenance
-from trajbench.scoring import load_ground_truth, score_store
+from trajbench.scoring import score_store
 
 #: av2 0.3.6's from_parquet uses a pandas keyword that pandas 3 deprecates
 pytestmark = pytest.mark.filterwarnings("ignore:The inplace keyword")

@@ -87,9 +87,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 def cmd_score(args: argparse.Namespace) -> int:
+    from trajbench.ground_truth import load_ground_truth
     from trajbench.predictions import PredictionStore
     from trajbench.registry import DATASETS
-    from trajbench.scoring import load_ground_truth, score_store
+    from trajbench.scoring import score_store
 
     if args.submission:
         return _score_submission(args)
@@ -135,7 +136,7 @@ def _score_submission(args: argparse.Namespace) -> int:
 
 def cmd_ensemble(args: argparse.Namespace) -> int:
     from trajbench.predictions import PredictionStore
-    from trajbench.scoring import ensemble_stores
+    from trajbench.store_ensemble import ensemble_stores
 
     stores = [PredictionStore.read(store_path(p)) for p in args.predictions]
     if len(stores) < 2:

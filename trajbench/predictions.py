@@ -478,6 +478,13 @@ def _same_run(a: Provenance, b: Provenance) -> bool:
         b.predictor, b.run_id, b.checkpoint, b.config_hash)
 
 
+def scenario_slots(scenario_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(unique ids [S], scenario index [N], slot [N])`` of rows grouped by scenario."""
+    uniq, first, inverse = np.unique(scenario_ids, return_index=True, return_inverse=True)
+    return uniq, inverse, np.arange(len(scenario_ids)) - first[inverse]
+
+
+
 __all__ = [
     "FORMAT",
     "VERSION",
@@ -490,4 +497,5 @@ __all__ = [
     "match_rows",
     "pair_codes",
     "row_keys",
+    "scenario_slots",
 ]

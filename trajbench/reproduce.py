@@ -286,9 +286,11 @@ def _ensemble_metrics(done: list[Job], source: DataSource, setup: ReproduceSetup
     """Score of the K-means ensemble of the jobs' stores (cached by the member folders)."""
     from trajbench.cache import atomic_write_text
     from trajbench.experiments import _digest
+    from trajbench.ground_truth import load_ground_truth
     from trajbench.predictions import PredictionStore
     from trajbench.registry import DATASETS
-    from trajbench.scoring import ensemble_stores, load_ground_truth, score_store
+    from trajbench.scoring import score_store
+    from trajbench.store_ensemble import ensemble_stores
 
     key = _digest({"members": sorted(str(j.run_dir.resolve()) for j in done)})
     out = Path(setup.workdir) / "ensembles" / key

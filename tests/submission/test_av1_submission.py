@@ -11,9 +11,10 @@ import pytest
 from trajbench.datasets.argoverse1 import Av1Adapter
 from trajbench.datasets.synthetic import generate
 from trajbench.datasets.synthetic_source import SyntheticAdapter
+from trajbench.ground_truth import load_ground_truth
 from trajbench.predictions import PredictionStore
 from trajbench.scene import TrackCategory
-from trajbench.scoring import load_ground_truth, score_store
+from trajbench.scoring import score_store
 from trajbench.submission import (
     SubmissionError,
     dgfnet_prob_edit,

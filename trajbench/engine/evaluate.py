@@ -3,8 +3,9 @@
 `predict_store` runs a model over a feature cache in batches and keeps every real agent's K
 trajectories (converted once by `trajbench.forecast.forecast_to_city`) with provenance.
 `evaluate` adds the data preparation (preprocess the split into the shared cache) and the
-scoring against ground truth read by the dataset adapter (`trajbench.scoring`), and writes
-``OUT/predictions.parquet`` and ``OUT/metrics.json`` atomically. A split without futures (a test
+scoring (`trajbench.scoring`) against ground truth read by the dataset adapter
+(`trajbench.ground_truth`), and writes ``OUT/predictions.parquet`` and ``OUT/metrics.json``
+atomically. A split without futures (a test
 split) gets a store and no metrics.
 """
 
@@ -107,7 +108,8 @@ def evaluate(
 
     Metrics follow the data's protocol: AV1 (focal agent, K = 6 and 1, renormalised), AV2
     single-agent (focal, probabilities as given) plus AV2 multi-world (scored tracks)."""
-    from trajbench.scoring import load_ground_truth, score_store
+    from trajbench.ground_truth import load_ground_truth
+    from trajbench.scoring import score_store
 
     start = time.perf_counter()
     out = Path(out_dir)

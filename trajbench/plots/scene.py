@@ -25,12 +25,12 @@ from matplotlib.patches import Polygon
 from tqdm import tqdm
 
 from trajbench.adapter import DatasetAdapter
+from trajbench.ground_truth import category_mask, scene_ground_truth
 from trajbench.metrics import displacement_metrics
 from trajbench.plots._canvas import new_figure, save_png
 from trajbench.predictions import PredictionStore, Provenance
 from trajbench.scene import ObjectType, Scene, SceneError, TrackCategory
 
-TRACKS = ("focal", "scored", "all")
 #: smallest / largest automatic half width of the view window (m)
 MIN_RADIUS, MAX_RADIUS, MARGIN = 30.0, 200.0, 10.0
 #: panels per figure row
@@ -94,7 +94,6 @@ def oracle_store(scene: Scene, tracks: str = "scored") -> PredictionStore:
     """A K = 1 store holding the ground-truth future of `scene`'s tracks (``"focal"``,
     ``"scored"`` or ``"all"``; ``[R, 1, T_future, 2]`` city frame, probability 1), predictor
     ``"ground truth"``. Raises ``ValueError`` for a scene without future steps."""
-    from trajbench.scoring import scene_ground_truth
 
     gt = scene_ground_truth(scene, tracks)
     meta = scene.meta
@@ -102,16 +101,6 @@ def oracle_store(scene: Scene, tracks: str = "scored") -> PredictionStore:
     return PredictionStore(gt.scenario_ids, gt.track_ids, gt.categories, future[:, None],
                            np.ones((len(gt), 1)), Provenance(meta.dataset, meta.split,
                                                              "ground truth"))
-
-
-def _category_mask(categories: np.ndarray, tracks: str) -> np.ndarray:
-    if tracks not in TRACKS:
-        raise ValueError(f"tracks must be one of {TRACKS}, got {tracks!r}")
-    if tracks == "focal":
-        return categories == TrackCategory.FOCAL
-    if tracks == "scored":
-        return categories >= TrackCategory.SCORED
-    return np.ones(len(categories), dtype=bool)
 
 
 class _Panel:
@@ -135,7 +124,7 @@ class _Panel:
         if unknown:
             raise ValueError(f"store {label!r}: scenario {meta.scenario_id} has no track(s) "
                              f"{unknown[:5]} ({meta.source})")
-        rows = rows[_category_mask(store.categories[rows], tracks)]
+        rows = rows[category_mask(store.categories[rows], tracks)]
         self.label = label
         self.trajs = np.asarray(store.trajs[rows], dtype=np.float64)
         self.probs = np.asarray(store.probs[rows], dtype=np.float64)
@@ -347,7 +336,7 @@ def plot_scene(
     if len(names) != len(stores):
         raise ValueError(f"{len(names)} labels for {len(stores)} stores")
     panels = [_Panel(scene, s, name, tracks) for s, name in zip(stores, names, strict=True)]
-    selected = _category_mask(scene.tracks.categories, tracks)
+    selected = category_mask(scene.tracks.categories, tracks)
     centre, half = _window(scene, panels, selected, radius)
     image = _raster_image(scene, centre, half)
     cols = min(len(panels), MAX_COLUMNS)

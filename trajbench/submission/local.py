@@ -13,8 +13,9 @@ from typing import Any
 
 import numpy as np
 
+from trajbench.ground_truth import load_ground_truth
 from trajbench.registry import DATASETS
-from trajbench.scoring import PROTOCOLS, load_ground_truth, score_store
+from trajbench.scoring import PROTOCOLS, score_store
 from trajbench.submission.expected import dataset_scenarios
 from trajbench.submission.problems import Problem, raise_if_any
 from trajbench.submission.to_store import submission_format, submission_to_store
