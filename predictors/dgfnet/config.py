@@ -5,6 +5,16 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from typing import Any
 
+#: input and horizon sizes per feature layout: the reference AV1 model and the AV2 port of
+#: Appendix C (`layout` matches on the input sizes; ``n_fpn_scale`` follows the history length)
+LAYOUT_SIZES: dict[str, dict[str, int]] = {
+    "av1": {"in_actor": 3, "in_lane": 10, "in_lane_sc": 8, "t_obs": 20, "t_fut": 30,
+            "n_fpn_scale": 3},
+    "av2": {"in_actor": 14, "in_lane": 16, "in_lane_sc": 14, "t_obs": 48, "t_fut": 60,
+            "n_fpn_scale": 4},
+}
+_INPUT_SIZES = ("in_actor", "in_lane", "in_lane_sc", "t_obs", "t_fut")
+
 
 @dataclass(frozen=True)
 class DGFNetConfig:
@@ -105,12 +115,26 @@ class DGFNetConfig:
         """Width of the final decoder's input feature."""
         return self.d_decoder_final if self.sff else self.d_embed
 
+    @property
+    def layout(self) -> str | None:
+        """The feature layout (``"av1"`` / ``"av2"``) of these input sizes; None if custom."""
+        for name, sizes in LAYOUT_SIZES.items():
+            if all(getattr(self, k) == sizes[k] for k in _INPUT_SIZES):
+                return name
+        return None
+
+    @staticmethod
+    def layout_hint(layout: str) -> str:
+        """The ``--set`` overrides that give DGFNet the sizes of `layout` (empty if unknown)."""
+        sizes = LAYOUT_SIZES.get(layout)
+        if sizes is None:
+            return ""
+        return " ".join(f"--set {k}={v}" for k, v in sizes.items())
+
     @classmethod
     def av2(cls, **overrides: Any) -> DGFNetConfig:
         """The AV2 sizes of Appendix C: 48 observed steps, 60 future, 4 FPN scales, 14/16/14."""
-        base = dict(in_actor=14, in_lane=16, in_lane_sc=14, t_obs=48, t_fut=60, n_fpn_scale=4)
-        base.update(overrides)
-        return cls(**base)
+        return cls(**{**LAYOUT_SIZES["av2"], **overrides})
 
     def with_(self, **overrides: Any) -> DGFNetConfig:
         return replace(self, **overrides)

@@ -40,7 +40,7 @@ class DGFNet(Predictor):
     """DGFNet (RA-L 2025) and its ablation rows; agent-local ``K = 6`` forecasts for all agents."""
 
     config_class = DGFNetConfig
-    layout = None
+
     consumes = (
         "agents/history",
         "agents/history_sc",
@@ -50,6 +50,11 @@ class DGFNet(Predictor):
         "lanes/mask",
         "rpe",
     )
+
+    @property
+    def layout(self) -> str | None:  # type: ignore[override]
+        """``"av1"`` / ``"av2"`` from the config's input sizes (None for custom sizes: any)."""
+        return self.config.layout
 
     def __init__(
         self, config: DGFNetConfig | None = None, loss_config: DGFNetLossConfig | None = None

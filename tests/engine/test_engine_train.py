@@ -134,12 +134,12 @@ def test_constant_velocity_is_refused(engine_data, workdir, capsys):
     assert not (workdir / "cv").exists()
 
 
-def test_layout_mismatch_is_refused(engine_data, monkeypatch):
-    from trajbench.predictors.dgfnet.model import DGFNet
+def test_layout_mismatch_is_refused_with_the_sizes_to_set(engine_data):
+    from trajbench.predictors.dgfnet.config import LAYOUT_SIZES
 
-    monkeypatch.setattr(DGFNet, "layout", "av2")
-    with pytest.raises(ValueError, match="needs the av2 layout"):
-        _spec(engine_data)
+    with pytest.raises(ValueError, match="needs the av2 layout") as err:
+        _spec(engine_data, overrides=dict(LAYOUT_SIZES["av2"]))
+    assert "for av1 data give it these sizes: --set in_actor=3 --set in_lane=10" in str(err.value)
 
 
 def test_unknown_predictor_option_is_refused(engine_data):

@@ -85,6 +85,16 @@ def test_av2_sizes_run():
     assert out.trajs.shape == (1, 2, 6, 60, 2)
 
 
+def test_layout_follows_the_input_sizes():
+    assert DGFNetConfig().layout == "av1" and DGFNetConfig.av2().layout == "av2"
+    assert DGFNetConfig(t_fut=12).layout is None  # custom sizes: no layout check
+    assert PREDICTORS.get("dgfnet").build(DGFNetConfig.av2()).layout == "av2"
+    assert PREDICTORS.get("dgfnet_sff").build().layout == "av1"
+    assert DGFNetConfig.layout_hint("av2").split() == [
+        "--set", "in_actor=14", "--set", "in_lane=16", "--set", "in_lane_sc=14", "--set",
+        "t_obs=48", "--set", "t_fut=60", "--set", "n_fpn_scale=4"]
+
+
 def test_invalid_switches_rejected():
     with pytest.raises(ValueError):
         DGFNetConfig(agent_branch=False, scene_branch=False)
