@@ -19,14 +19,14 @@ from tqdm import tqdm
 
 from trajbench.adapter import DatasetAdapter, DatasetConfigError
 from trajbench.metrics.errors import last_valid_index
-from trajbench.predictions import canonical_order, pair_codes, row_keys
+from trajbench.predictions import TrackRows, canonical_order, pair_codes
 from trajbench.scene import Scene, SceneError, TrackCategory
 
 TRACKS = ("focal", "scored", "all")
 
 
 @dataclass(eq=False)
-class GroundTruth:
+class GroundTruth(TrackRows):
     """Observed history and future of the evaluated tracks, city frame, one row per track.
 
     ``scenario_ids [R]``, ``track_ids [R]`` (str), ``categories [R]`` int8 `TrackCategory`,
@@ -63,23 +63,9 @@ class GroundTruth:
         if missing:
             raise ValueError(f"no city for scenario(s) {sorted(missing)[:3]}")
 
-    def __len__(self) -> int:
-        return len(self.scenario_ids)
-
     @property
     def num_steps(self) -> int:
         return self.future.shape[1]
-
-    def pairs(self) -> tuple[np.ndarray, np.ndarray]:
-        return self.scenario_ids, self.track_ids
-
-    def keys(self) -> np.ndarray:
-        """``[R]`` string keys of the (scenario, track) pairs."""
-        return row_keys(self.scenario_ids, self.track_ids)
-
-    def scenarios(self) -> np.ndarray:
-        """Sorted unique scenario ids."""
-        return np.unique(self.scenario_ids)
 
     @property
     def observed_last(self) -> np.ndarray:

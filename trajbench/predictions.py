@@ -162,8 +162,33 @@ def canonical_order(scenario_ids: np.ndarray) -> np.ndarray:
     return np.argsort(scenario_ids, kind="stable")
 
 
+class TrackRows:
+    """Rows keyed by (scenario, track): ``scenario_ids [R]`` and ``track_ids [R]`` (str).
+
+    Shared by `PredictionStore` and `trajbench.ground_truth.GroundTruth`.
+    """
+
+    scenario_ids: np.ndarray
+    track_ids: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.scenario_ids)
+
+    def pairs(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(scenario_ids, track_ids)``, for `match_pairs` / `pair_codes`."""
+        return self.scenario_ids, self.track_ids
+
+    def keys(self) -> np.ndarray:
+        """``[R]`` string keys of the (scenario, track) pairs (see `row_keys`)."""
+        return row_keys(self.scenario_ids, self.track_ids)
+
+    def scenarios(self) -> np.ndarray:
+        """Sorted unique scenario ids."""
+        return np.unique(self.scenario_ids)
+
+
 @dataclass(eq=False)
-class PredictionStore:
+class PredictionStore(TrackRows):
     """K city-frame trajectories per (scenario, track); see the module docstring for the rules."""
 
     scenario_ids: np.ndarray
@@ -216,9 +241,6 @@ class PredictionStore:
 
     # --- shape -----------------------------------------------------------------------------
 
-    def __len__(self) -> int:
-        return len(self.scenario_ids)
-
     @property
     def num_modes(self) -> int:
         return self.trajs.shape[1]
@@ -226,18 +248,6 @@ class PredictionStore:
     @property
     def num_steps(self) -> int:
         return self.trajs.shape[2]
-
-    def pairs(self) -> tuple[np.ndarray, np.ndarray]:
-        """``(scenario_ids, track_ids)``, for `match_pairs` / `pair_codes`."""
-        return self.scenario_ids, self.track_ids
-
-    def keys(self) -> np.ndarray:
-        """``[R]`` string keys of the (scenario, track) pairs (see `row_keys`)."""
-        return row_keys(self.scenario_ids, self.track_ids)
-
-    def scenarios(self) -> np.ndarray:
-        """Sorted unique scenario ids."""
-        return np.unique(self.scenario_ids)
 
     # --- subsets ---------------------------------------------------------------------------
 
@@ -267,8 +277,8 @@ class PredictionStore:
         Raises ``KeyError`` naming the scenarios that have no row in the store.
         """
         wanted = self.scenarios() if scenario_ids is None else _str_array(list(scenario_ids))
-        uniq, first, inverse, counts = np.unique(self.scenario_ids, return_index=True,
-                                                 return_inverse=True, return_counts=True)
+        uniq, inverse, slot = scenario_slots(self.scenario_ids)
+        counts = np.bincount(inverse, minlength=len(uniq))
         pos = np.searchsorted(uniq, wanted).clip(0, max(len(uniq) - 1, 0))
         found = (uniq[pos] == wanted) if len(uniq) else np.zeros(len(wanted), bool)
         if not np.all(found):
@@ -276,7 +286,6 @@ class PredictionStore:
             raise KeyError(f"{len(missing)} scenario(s) not in the store, e.g. {missing[:3]}")
         s = len(wanted)
         a = int(counts[pos].max()) if s else 0
-        slot = np.arange(len(self)) - first[inverse]
         out_of = np.full(len(uniq), -1, dtype=np.int64)  # store scenario -> output index
         out_of[pos] = np.arange(s)
         target = out_of[inverse]
@@ -484,7 +493,6 @@ def scenario_slots(scenario_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np
     return uniq, inverse, np.arange(len(scenario_ids)) - first[inverse]
 
 
-
 __all__ = [
     "FORMAT",
     "VERSION",
@@ -492,6 +500,7 @@ __all__ = [
     "PredictionStore",
     "Provenance",
     "StoreError",
+    "TrackRows",
     "canonical_order",
     "match_pairs",
     "match_rows",

@@ -40,7 +40,6 @@ class DGFNet(Predictor):
     """DGFNet (RA-L 2025) and its ablation rows; agent-local ``K = 6`` forecasts for all agents."""
 
     config_class = DGFNetConfig
-
     consumes = (
         "agents/history",
         "agents/history_sc",

@@ -311,8 +311,8 @@ def make_spec(predictor: str, dataset: str, root: str | Path, *, seed: int,
     layout = layouts["train"]
     model_layout = getattr(model, "layout", None)
     if model_layout is not None and model_layout != layout:
-        hint_of = getattr(getattr(model, "config", None), "layout_hint", None)
-        hint = hint_of(layout) if callable(hint_of) else ""
+        hint_of = getattr(entry.config, "layout_hint", None)  # a config class may offer one
+        hint = hint_of(layout) if hint_of is not None else ""
         raise ValueError(f"predictor {predictor!r} needs the {model_layout} layout, but "
                          f"dataset {dataset!r} at {root} has the {layout} layout"
                          + (f"; for {layout} data give it these sizes: {hint}" if hint else ""))

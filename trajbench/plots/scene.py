@@ -94,7 +94,6 @@ def oracle_store(scene: Scene, tracks: str = "scored") -> PredictionStore:
     """A K = 1 store holding the ground-truth future of `scene`'s tracks (``"focal"``,
     ``"scored"`` or ``"all"``; ``[R, 1, T_future, 2]`` city frame, probability 1), predictor
     ``"ground truth"``. Raises ``ValueError`` for a scene without future steps."""
-
     gt = scene_ground_truth(scene, tracks)
     meta = scene.meta
     future = np.where(gt.valid[..., None], gt.future, np.nan)
