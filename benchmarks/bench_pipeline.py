@@ -23,11 +23,11 @@ from pathlib import Path
 
 import numpy as np
 
-from trajbench.batch import SceneDataset, collate_scenes
-from trajbench.cache import FeatureCache
+from trajbench.data.batch import SceneDataset, collate_scenes
+from trajbench.data.cache import FeatureCache
+from trajbench.data.preprocess import preprocess
 from trajbench.datasets.argoverse2 import Av2Adapter
 from trajbench.features.builder import build_features
-from trajbench.preprocess import preprocess
 
 
 def time_stages(adapter, root: Path, splits: list[str]) -> tuple[int, float, float]:

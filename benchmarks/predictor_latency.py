@@ -5,7 +5,7 @@ Usage: ``python benchmarks/predictor_latency.py [--json OUT.json] [--threads 2] 
 
 Every predictor sees the same inputs: ``--scenes`` synthetic Argoverse 1 scenes (with maps)
 written by the generator and featurised by the real pipeline, one scene per batch. Latency is the
-median over scenes and repeats (`trajbench.efficiency.forward_latency`).
+median over scenes and repeats (`trajbench.evaluation.efficiency.forward_latency`).
 """
 
 from __future__ import annotations
@@ -18,11 +18,11 @@ from pathlib import Path
 import torch
 from tabulate import tabulate
 
-from trajbench.batch import SceneDataset, collate_scenes
+from trajbench.data.batch import SceneDataset, collate_scenes
+from trajbench.data.preprocess import preprocess
 from trajbench.datasets.synthetic import generate
 from trajbench.datasets.synthetic_source import SyntheticAdapter
-from trajbench.efficiency import forward_latency, parameter_count
-from trajbench.preprocess import preprocess
+from trajbench.evaluation.efficiency import forward_latency, parameter_count
 from trajbench.registry import PREDICTORS
 
 

@@ -43,7 +43,7 @@ def synth_root(tmp_path_factory) -> Path:
 def synth_gt(synth_root):
     """``(GroundTruth, failures)`` of every track of `synth_root`."""
     from trajbench.datasets.synthetic_source import SyntheticAdapter
-    from trajbench.ground_truth import load_ground_truth
+    from trajbench.evaluation.ground_truth import load_ground_truth
 
     return load_ground_truth(SyntheticAdapter(), synth_root, "val", tracks="all", progress=False)
 
@@ -52,7 +52,7 @@ def synth_gt(synth_root):
 def av2_gt(av2_root):
     """The scored tracks' ground truth of the 19 real AV2 val samples."""
     from trajbench.datasets.argoverse2 import Av2Adapter
-    from trajbench.ground_truth import load_ground_truth
+    from trajbench.evaluation.ground_truth import load_ground_truth
 
     gt, failures = load_ground_truth(Av2Adapter(), av2_root, "val", tracks="scored",
                                      progress=False)

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from trajbench.batch import SceneDataset, collate_scenes
+from trajbench.data.batch import SceneDataset, collate_scenes
+from trajbench.data.preprocess import preprocess
 from trajbench.datasets.argoverse2 import Av2Adapter
 from trajbench.forecast import Forecast, forecast_to_city
-from trajbench.preprocess import preprocess
 
 
 def test_shape_checks():

@@ -1,6 +1,6 @@
 """The predictor contract: `Forecast` (agent-local output) and `Predictor` (the nn.Module base).
 
-A predictor takes a padded batch (`trajbench.batch.collate_scenes`) and returns a `Forecast`:
+A predictor takes a padded batch (`trajbench.data.batch.collate_scenes`) and returns a `Forecast`:
 trajectories ``[B, A, K, T, 2]`` in each agent's local frame and probabilities ``[B, A, K]``,
 plus the intermediate outputs its loss needs (``extras``). `forecast_to_city` is the one
 converter from a `Forecast` to city-frame trajectories.

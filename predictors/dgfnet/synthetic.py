@@ -20,7 +20,7 @@ from .config import DGFNetConfig
 def random_batch(
     sizes: Sequence[tuple[int, int]], config: DGFNetConfig | None = None, seed: int = 0
 ) -> TensorDict:
-    """A padded batch with scenes of ``(actors, lanes)`` `sizes` (see `trajbench.batch`)."""
+    """A padded batch with scenes of ``(actors, lanes)`` `sizes` (see `trajbench.data.batch`)."""
     cfg = config or DGFNetConfig()
     g = torch.Generator().manual_seed(seed)
     b = len(sizes)

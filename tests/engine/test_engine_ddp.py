@@ -19,7 +19,7 @@ from pathlib import Path
 import torch
 from conftest import python_cmd, train_args
 
-from trajbench.batch import SceneDataset, collate_scenes
+from trajbench.data.batch import SceneDataset, collate_scenes
 from trajbench.engine.data import epoch_batches
 from trajbench.engine.loop import seed_everything
 from trajbench.engine.runs import RunSpec, build_predictor, load_checkpoint, read_config

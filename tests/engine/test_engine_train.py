@@ -12,8 +12,8 @@ import pytest
 import torch
 from conftest import SMALL_DGFNET, train_args
 
-from trajbench.batch import SceneDataset, collate_scenes
 from trajbench.cli import main
+from trajbench.data.batch import SceneDataset, collate_scenes
 from trajbench.engine import find_run, is_done, load_model, make_spec, run_hash, train
 from trajbench.engine.runs import RunMismatchError, RunSpec, load_checkpoint, read_config
 

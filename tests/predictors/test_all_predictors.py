@@ -10,10 +10,10 @@ from __future__ import annotations
 import pytest
 import torch
 
-from trajbench.batch import SceneDataset, collate_scenes
+from trajbench.data.batch import SceneDataset, collate_scenes
+from trajbench.data.preprocess import preprocess
 from trajbench.datasets.synthetic import generate
 from trajbench.datasets.synthetic_source import SyntheticAdapter
-from trajbench.preprocess import preprocess
 from trajbench.registry import PREDICTORS
 
 #: pinned parameter counts (DGFNet rows: the reference table, 2,304 unused key biases included)

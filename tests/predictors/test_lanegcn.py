@@ -12,12 +12,12 @@ import math
 import pytest
 import torch
 
-from trajbench.batch import SceneDataset, collate_scenes
+from trajbench.data.batch import SceneDataset, collate_scenes
+from trajbench.data.preprocess import preprocess
 from trajbench.datasets.synthetic import generate
 from trajbench.datasets.synthetic_source import SyntheticAdapter
 from trajbench.forecast import local_to_scene
 from trajbench.predictors.lanegcn import LaneGCN, LaneGCNConfig, lanegcn_loss
-from trajbench.preprocess import preprocess
 from trajbench.registry import PREDICTORS
 
 #: section 3 of the reference spec (LaneGCN's own config, instantiated on CPU)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from trajbench.batch import collate_scenes
+from trajbench.data.batch import collate_scenes
 from trajbench.features.builder import build_features
 from trajbench.forecast import forecast_to_city
 from trajbench.predictors.constant_velocity import ConstantVelocity

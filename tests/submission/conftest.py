@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from trajbench.datasets.argoverse2 import Av2Adapter
-from trajbench.ground_truth import GroundTruth, load_ground_truth
-from trajbench.predictions import PredictionStore, Provenance
+from trajbench.evaluation.ground_truth import GroundTruth, load_ground_truth
+from trajbench.evaluation.store import PredictionStore, Provenance
 from trajbench.submission import expected_tracks
 
 K = 6

@@ -11,10 +11,10 @@ import pytest
 from trajbench.datasets.argoverse1 import Av1Adapter
 from trajbench.datasets.synthetic import generate
 from trajbench.datasets.synthetic_source import SyntheticAdapter
-from trajbench.ground_truth import load_ground_truth
-from trajbench.predictions import PredictionStore
+from trajbench.evaluation.ground_truth import load_ground_truth
+from trajbench.evaluation.scoring import score_store
+from trajbench.evaluation.store import PredictionStore
 from trajbench.scene import TrackCategory
-from trajbench.scoring import score_store
 from trajbench.submission import (
     SubmissionError,
     dgfnet_prob_edit,
@@ -111,7 +111,7 @@ def test_prob_edit_is_opt_in(tmp_path):
     rng = np.random.default_rng(0)
     trajs = gt.future[:, None] + rng.normal(size=(len(gt), 6, 30, 2))
     probs = rng.dirichlet(np.ones(6), len(gt))
-    from trajbench.predictions import Provenance
+    from trajbench.evaluation.store import Provenance
 
     store = PredictionStore(gt.scenario_ids, gt.track_ids, gt.categories, trajs, probs,
                             Provenance("synthetic", "val", "random"))

@@ -9,9 +9,9 @@ from av2.datasets.motion_forecasting.eval.metrics import compute_brier_fde, comp
 from av2.datasets.motion_forecasting.eval.submission import ChallengeSubmission
 
 from trajbench.datasets.argoverse2 import Av2Adapter
-from trajbench.predictions import PredictionStore, Provenance
+from trajbench.evaluation.scoring import score_store
+from trajbench.evaluation.store import PredictionStore, Provenance
 from trajbench.scene import TrackCategory
-from trajbench.scoring import score_store
 from trajbench.submission import (
     SubmissionError,
     break_ties,

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from trajbench.predictions import PredictionStore, Provenance
+from trajbench.evaluation.store import PredictionStore, Provenance
 
 K = 6
 

@@ -2,7 +2,7 @@
 the training loop (`loop`; its entry point is `trajbench.engine.train`), validation
 (`validate`), DDP helpers (`distributed`) and the ``trajbench train`` command (`commands`).
 
-The names below load lazily, so ``trajbench.engine.commands`` (imported by every CLI call)
+The names below load lazily, so ``trajbench.cli.train`` (imported by every CLI call)
 does not pull in torch.
 """
 

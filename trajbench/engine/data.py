@@ -18,7 +18,7 @@ from typing import Any
 import torch
 from torch.utils.data import DataLoader
 
-from trajbench.batch import SceneDataset, collate_scenes
+from trajbench.data.batch import SceneDataset, collate_scenes
 from trajbench.features.config import FeatureConfig
 from trajbench.registry import DATASETS
 
@@ -55,7 +55,7 @@ def data_fingerprint(adapter, root: str | Path, split: str, limit: int | None) -
 def prepare_split(adapter, dataset: str, root: str | Path, split: str, cache_root: Path,
                   config: FeatureConfig, limit: int | None, progress: bool) -> Path:
     """Preprocess (resumably) one split into ``cache_root``; returns the cache folder."""
-    from trajbench.preprocess import preprocess
+    from trajbench.data.preprocess import preprocess
 
     report = preprocess(adapter, root, split, cache_root, config=config, limit=limit,
                         progress=progress, dataset_name=dataset)

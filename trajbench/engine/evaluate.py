@@ -3,10 +3,10 @@
 `predict_store` runs a model over a feature cache in batches and keeps every real agent's K
 trajectories (converted once by `trajbench.forecast.forecast_to_city`) with provenance.
 `evaluate` adds the data preparation (preprocess the split into the shared cache) and the
-scoring (`trajbench.scoring`) against ground truth read by the dataset adapter
-(`trajbench.ground_truth`), and writes ``OUT/predictions.parquet`` and ``OUT/metrics.json``
-atomically. A split without futures (a test
-split) gets a store and no metrics.
+scoring (`trajbench.evaluation.scoring`) against ground truth read by the dataset adapter
+(`trajbench.evaluation.ground_truth`), and writes ``OUT/predictions.parquet`` and
+``OUT/metrics.json`` atomically. A split without futures (a test split) gets a store and no
+metrics.
 """
 
 from __future__ import annotations
@@ -20,12 +20,12 @@ from typing import Any
 import torch
 from tqdm import tqdm
 
-from trajbench.batch import SceneDataset, make_loader
-from trajbench.cache import atomic_write_text
+from trajbench.data.batch import SceneDataset, make_loader
+from trajbench.data.preprocess import preprocess
+from trajbench.evaluation.store import PredictionStore, Provenance
 from trajbench.features.config import FeatureConfig
 from trajbench.forecast import Predictor, forecast_to_city
-from trajbench.predictions import PredictionStore, Provenance
-from trajbench.preprocess import preprocess
+from trajbench.io import atomic_write_text
 from trajbench.registry import DATASETS
 
 PROTOCOLS = {"av1": ("av1",), "av2": ("av2", "av2_multi")}
@@ -108,8 +108,8 @@ def evaluate(
 
     Metrics follow the data's protocol: AV1 (focal agent, K = 6 and 1, renormalised), AV2
     single-agent (focal, probabilities as given) plus AV2 multi-world (scored tracks)."""
-    from trajbench.ground_truth import load_ground_truth
-    from trajbench.scoring import score_store
+    from trajbench.evaluation.ground_truth import load_ground_truth
+    from trajbench.evaluation.scoring import score_store
 
     start = time.perf_counter()
     out = Path(out_dir)

@@ -29,8 +29,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from trajbench.batch import SceneDataset
-from trajbench.cache import atomic_write_text, remove_stale_temp_files
+from trajbench.data.batch import SceneDataset
 from trajbench.engine import data as D
 from trajbench.engine import distributed as dist
 from trajbench.engine.runs import (
@@ -50,6 +49,7 @@ from trajbench.engine.runs import (
 from trajbench.engine.schedule import PolylineLR, ValSchedule, milestone_epochs
 from trajbench.engine.validate import BEST_METRIC, ValResult, validate
 from trajbench.features.config import FeatureConfig
+from trajbench.io import atomic_write_text, remove_stale_temp_files
 
 
 @dataclass

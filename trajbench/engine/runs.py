@@ -42,7 +42,7 @@ from typing import Any
 
 import torch
 
-from trajbench.cache import atomic_write_text, durable_replace, temp_path
+from trajbench.io import atomic_write_text, durable_replace, temp_path
 from trajbench.registry import PREDICTORS
 
 SPEC_FORMAT = "trajbench-run/1"

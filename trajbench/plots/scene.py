@@ -25,10 +25,10 @@ from matplotlib.patches import Polygon
 from tqdm import tqdm
 
 from trajbench.adapter import DatasetAdapter
-from trajbench.ground_truth import category_mask, scene_ground_truth
+from trajbench.evaluation.ground_truth import category_mask, scene_ground_truth
+from trajbench.evaluation.store import PredictionStore, Provenance
 from trajbench.metrics import displacement_metrics
 from trajbench.plots._canvas import new_figure, save_png
-from trajbench.predictions import PredictionStore, Provenance
 from trajbench.scene import ObjectType, Scene, SceneError, TrackCategory
 
 #: smallest / largest automatic half width of the view window (m)

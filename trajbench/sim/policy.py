@@ -17,7 +17,7 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from trajbench.batch import collate_scenes
+from trajbench.data.batch import collate_scenes
 from trajbench.features.builder import build_features
 from trajbench.features.config import FeatureConfig
 from trajbench.forecast import Predictor, forecast_to_city

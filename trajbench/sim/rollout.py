@@ -18,7 +18,7 @@ from typing import Any
 from tqdm.auto import tqdm
 
 from trajbench.adapter import DatasetAdapter
-from trajbench.cache import atomic_write_text
+from trajbench.io import atomic_write_text
 from trajbench.scene import Scene, SceneError
 from trajbench.sim.env import ClosedLoopEnv, SimConfig
 from trajbench.sim.metrics import Rollout, aggregate, score_rollout

@@ -13,7 +13,7 @@
 * `expected_tracks(adapter, root, split)`: the split's scenarios and scored tracks, to check a
   store against (missing scenarios / tracks).
 * `submission_to_store(path, dataset, split, root)`: a submission file as a `PredictionStore`,
-  for `trajbench.scoring.score_store` (``trajbench score-submission``).
+  for `trajbench.evaluation.scoring.score_store` (``trajbench score-submission``).
 
 All coordinates are in the city frame.
 """
@@ -23,7 +23,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from trajbench.predictions import PredictionStore
+from trajbench.evaluation.store import PredictionStore
 from trajbench.submission.av1 import dgfnet_prob_edit, read_av1, write_av1
 from trajbench.submission.av2 import break_ties, read_av2, write_av2
 from trajbench.submission.check import (

@@ -20,8 +20,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from trajbench.cache import durable_replace, temp_path
-from trajbench.predictions import PredictionStore
+from trajbench.evaluation.store import PredictionStore
+from trajbench.io import durable_replace, temp_path
 from trajbench.submission.check import HORIZON, SubmissionPlan
 
 DATASET = "argoverse_forecasting"

@@ -31,8 +31,8 @@ from av2.datasets.motion_forecasting.eval.submission import (
     ChallengeSubmission,
 )
 
-from trajbench.cache import durable_replace, temp_path
-from trajbench.predictions import PredictionStore
+from trajbench.evaluation.store import PredictionStore
+from trajbench.io import durable_replace, temp_path
 from trajbench.submission.check import HORIZON, SubmissionPlan
 from trajbench.submission.problems import Problem, raise_if_any
 

@@ -6,8 +6,9 @@
 * single-agent (``av2`` and ``av1``): the FOCAL row of every scenario, with its own
   probabilities;
 * multi-world (``av2`` only): every scored track (FOCAL + SCORED), all carrying the **focal
-  track's probabilities** as the scenario's world probabilities (as `trajbench.scoring` scores
-  them); rows whose own probabilities differ are counted in the notes.
+  track's probabilities** as the scenario's world probabilities (as
+  `trajbench.evaluation.scoring` scores them); rows whose own probabilities differ are counted
+  in the notes.
 
 The tracks come from the dataset when `expected` is given (`expected_tracks`: missing and extra
 scenarios, missing scored tracks, a store focal that is not the dataset's), else from the store's
@@ -23,7 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from trajbench.predictions import PredictionStore
+from trajbench.evaluation.store import PredictionStore
 from trajbench.scene import TrackCategory
 from trajbench.submission.expected import ExpectedTracks
 from trajbench.submission.problems import MAX_SHOWN, Problem, raise_if_any

@@ -2,8 +2,8 @@
 
 The protocol follows the file: ``av1`` for an AV1 h5 (focal, top-K renormalised), ``av2_multi``
 for an AV2 parquet with several tracks in some scenario, else ``av2`` (single-agent); see
-`trajbench.scoring`. Like the server, it refuses a submission that misses scenarios of the
-split unless ``partial=True``.
+`trajbench.evaluation.scoring`. Like the server, it refuses a submission that misses scenarios
+of the split unless ``partial=True``.
 """
 
 from __future__ import annotations
@@ -13,9 +13,9 @@ from typing import Any
 
 import numpy as np
 
-from trajbench.ground_truth import load_ground_truth
+from trajbench.evaluation.ground_truth import load_ground_truth
+from trajbench.evaluation.scoring import PROTOCOLS, score_store
 from trajbench.registry import DATASETS
-from trajbench.scoring import PROTOCOLS, score_store
 from trajbench.submission.expected import dataset_scenarios
 from trajbench.submission.problems import Problem, raise_if_any
 from trajbench.submission.to_store import submission_format, submission_to_store
@@ -38,7 +38,8 @@ def score_submission(
     partial: bool = False,
     progress: bool = True,
 ) -> dict[str, Any]:
-    """`trajbench.scoring.score_store` of the submission at `path`, plus ``submission`` info.
+    """`trajbench.evaluation.scoring.score_store` of the submission at `path`, plus
+    ``submission`` info.
 
     Raises `SubmissionError` when scenarios of the split are missing (unless `partial`) or the
     file names tracks / scenarios the split does not have.

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from trajbench.predictions import PredictionStore, Provenance
+from trajbench.evaluation.store import PredictionStore, Provenance
 from trajbench.registry import DATASETS
 from trajbench.scene import TrackCategory
 from trajbench.submission.av1 import read_av1

@@ -5,10 +5,10 @@ from __future__ import annotations
 import torch
 from my_predictor import MyPredictor, MyPredictorConfig
 
-from trajbench.batch import SceneDataset, collate_scenes
+from trajbench.data.batch import SceneDataset, collate_scenes
+from trajbench.data.preprocess import preprocess
 from trajbench.datasets.synthetic import generate
 from trajbench.datasets.synthetic_source import SyntheticAdapter, SyntheticConfig
-from trajbench.preprocess import preprocess
 from trajbench.registry import PREDICTORS
 
 

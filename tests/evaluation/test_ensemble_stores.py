@@ -1,0 +1,91 @@
+"""K-means ensembles of prediction stores (alignment, refusals, chunking)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from stores import K, noisy_store, oracle_store
+
+from trajbench.evaluation.ensemble_stores import ensemble_stores
+from trajbench.evaluation.scoring import score_store
+from trajbench.evaluation.store import PredictionStore, Provenance
+from trajbench.scene import TrackCategory
+
+
+def test_ensemble_of_two_copies_gives_the_modes_back(av2_gt):
+    store = noisy_store(av2_gt, seed=1, scale=10.0)
+    copy = PredictionStore(store.scenario_ids, store.track_ids, store.categories,
+                           store.trajs.copy(), store.probs.copy(),
+                           Provenance("av2", "val", "noisy1", run_id="again"))
+    ens = ensemble_stores([store, copy], k=K)
+    assert ens.keys().tolist() == store.keys().tolist()
+    np.testing.assert_allclose(ens.probs.sum(1), 1.0, atol=1e-12)
+    order = np.argsort(-store.probs, axis=1, kind="stable")
+    want = np.take_along_axis(store.trajs, order[..., None, None], 1)
+    np.testing.assert_allclose(ens.trajs, want, atol=1e-9)
+    np.testing.assert_allclose(ens.probs, np.take_along_axis(store.probs, order, 1), atol=1e-12)
+    assert ens.provenance.predictor == "ensemble"
+    assert [m["run_id"] for m in ens.provenance.extra["members"]] == ["1", "again"]
+
+    worlds = ensemble_stores([store, copy], multi_world=True)
+    np.testing.assert_allclose(worlds.probs.sum(1), 1.0, atol=1e-12)
+    rows = np.flatnonzero(store.scenario_ids == store.scenarios()[0])
+    focal = rows[store.categories[rows] == TrackCategory.FOCAL][0]
+    order = np.argsort(-store.probs[focal], kind="stable")
+    np.testing.assert_allclose(worlds.trajs[rows], store.trajs[rows][:, order], atol=1e-9)
+    np.testing.assert_array_equal(worlds.probs[rows], worlds.probs[rows[:1]].repeat(len(rows), 0))
+    assert score_store(worlds, av2_gt, "av2_multi")["metrics"]["avg_min_fde_k6"] == \
+        pytest.approx(score_store(store, av2_gt, "av2_multi")["metrics"]["avg_min_fde_k6"])
+
+
+def test_ensemble_aligns_row_order_and_refuses_mismatches(av2_gt):
+    a = noisy_store(av2_gt, seed=1)
+    b = noisy_store(av2_gt, seed=2)
+    perm = np.random.default_rng(0).permutation(len(b))
+    shuffled = b.take(perm)  # same rows, other order inside the scenarios
+    e1, e2 = ensemble_stores([a, b]), ensemble_stores([a, shuffled])
+    assert e1.trajs.tobytes() == e2.trajs.tobytes()
+
+    with pytest.raises(ValueError, match="different splits"):
+        ensemble_stores([a, PredictionStore(b.scenario_ids, b.track_ids, b.categories, b.trajs,
+                                            b.probs, Provenance("av2", "train", "x"))])
+    with pytest.raises(ValueError, match="other scenarios"):
+        ensemble_stores([a, b.select(scenario_ids=b.scenarios()[1:])])
+    with pytest.raises(ValueError, match=r"other \(scenario, track\) rows"):
+        ensemble_stores([a, b.focal()])
+    with pytest.raises(ValueError, match=r"\[K, T, 2\]"):
+        ensemble_stores([a, _fewer_modes(b)])
+
+
+def _fewer_modes(store: PredictionStore) -> PredictionStore:
+    probs = store.probs[:, :3] / store.probs[:, :3].sum(1, keepdims=True)
+    return PredictionStore(store.scenario_ids, store.track_ids, store.categories,
+                           store.trajs[:, :3].copy(), probs, store.provenance)
+
+
+def test_chunking_changes_no_result(av2_gt, monkeypatch):
+    import trajbench.evaluation.ensemble_stores as store_ensemble
+
+    a, b = noisy_store(av2_gt, seed=1), noisy_store(av2_gt, seed=2)
+    worlds = ensemble_stores([a, b], multi_world=True)
+    tracks = ensemble_stores([a, b])
+    monkeypatch.setattr(store_ensemble, "WORLD_CHUNK", 4)
+    monkeypatch.setattr(store_ensemble, "ENSEMBLE_CHUNK_ROWS", 7)
+    assert ensemble_stores([a, b], multi_world=True).trajs.tobytes() == worlds.trajs.tobytes()
+    assert ensemble_stores([a, b]).trajs.tobytes() == tracks.trajs.tobytes()
+
+
+def test_oracle_and_ensemble_on_synthetic(synth_gt):
+    """The same checks without the shared samples (synthetic AV1: the focal track is scored)."""
+    gt = synth_gt[0].select("focal")
+    oracle = oracle_store(gt, dataset="synthetic")
+    for protocol, key in (("av1", "min_fde_k6"), ("av2", "min_fde_k1"),
+                          ("av2_multi", "avg_min_fde_k6")):
+        res = score_store(oracle, gt, protocol)
+        assert res["metrics"][key] == 0.0 and res["num_scenarios"] == 6, protocol
+    twice = ensemble_stores([oracle, oracle])
+    order = np.argsort(-oracle.probs, axis=1, kind="stable")
+    np.testing.assert_allclose(twice.trajs, np.take_along_axis(
+        oracle.trajs, order[..., None, None], 1), atol=1e-9)
+    np.testing.assert_allclose(twice.probs.sum(1), 1.0, atol=1e-12)
+    assert score_store(twice, gt, "av1")["metrics"]["min_fde_k6"] == pytest.approx(0, abs=1e-9)

@@ -1,0 +1,48 @@
+"""`trajbench compare` at a tiny size: rows, efficiency columns and the difficulty breakdowns."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from trajbench.cli import main
+from trajbench.experiments.compare import DEFAULT_PREDICTORS, compare_spec
+
+
+def test_spec_adds_the_defaults_once():
+    spec = compare_spec(["dgfnet_scene_base", "dgfnet"])
+    assert [r.predictor for r in spec.rows] == ["dgfnet_scene_base", "dgfnet",
+                                                "constant_velocity", "lanegcn"]
+    assert [r.predictor for r in compare_spec(["dgfnet"], with_defaults=False).rows] == ["dgfnet"]
+    assert set(DEFAULT_PREDICTORS) <= {r.predictor for r in compare_spec([]).rows}
+    with pytest.raises(KeyError):
+        compare_spec(["no_such_predictor"])
+
+
+def test_compare_end_to_end(tmp_path):
+    code = main(["compare", "--predictors", "dgfnet_scene_base", "constant_velocity",
+                 "--no-defaults", "--workdir", str(tmp_path / "work"), "--results",
+                 str(tmp_path / "results"), "--epochs", "1", "--batch-size", "4",
+                 "--train-scenes", "8", "--val-scenes", "6", "--no-progress"])
+    assert code == 0
+    data = json.loads((tmp_path / "results" / "compare-synthetic-smoke.json").read_text())
+    rows = {r["label"]: r for r in data["rows"]}
+    assert set(rows) == {"dgfnet_scene_base", "constant_velocity"}
+    assert rows["dgfnet_scene_base"]["mean"]["parameters"] == 1_894_435
+    assert rows["constant_velocity"]["mean"]["parameters"] == 0
+    assert all(r["mean"]["latency_b1_ms"] > 0 for r in rows.values())
+    hard = data["hardest_by_cv_error"]
+    assert hard["sizes"]["all"] == 6 and hard["sizes"]["top 1%"] == 1
+    for label, row in hard["rows"].items():
+        assert row["mean"]["all"] == pytest.approx(rows[label]["mean"]["min_fde_k6"], rel=1e-9)
+    bins = data["by_difficulty"]["constant_velocity"]
+    assert bins and all(v >= 0 for v in bins.values())
+    md = (tmp_path / "results" / "compare-synthetic-smoke.md").read_text()
+    assert "minFDE6 by difficulty" in md and "hardest scenes" in md
+    assert data["scene_plots"] == ["compare-synthetic-smoke-scene-0.png",
+                                   "compare-synthetic-smoke-scene-1.png"]
+    for name in data["scene_plots"]:
+        png = tmp_path / "results" / name
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+        assert f"]({name})" in md

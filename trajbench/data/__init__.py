@@ -1,0 +1,1 @@
+"""Feature cache, preprocessing and padded batches: `cache`, `preprocess`, `batch`."""

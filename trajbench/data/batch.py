@@ -1,0 +1,146 @@
+"""Cached scenes → padded, masked batches (TensorDict) ready for any predictor.
+
+`SceneDataset` reads a `FeatureCache` and optionally mirrors scenes (section 1.3, with the
+``fixed`` or ``reference`` behaviour of `trajbench.features.augment`). `collate_scenes` pads
+variable scene sizes into dense tensors with one scatter per key (no per-sample Python loops
+over agents or lanes) and computes the RPE on the padded tokens.
+
+Batch layout (``B`` scenes, ``A``/``L`` the largest agent / lane-segment counts, ``E`` the largest
+edge count of each lane-graph relation):
+
+* ``agents/<key>``: ``[B, A, ...]`` for every ``agents/*`` feature; ``agents/mask`` ``[B, A]``.
+* ``lanes/<key>``: ``[B, L, ...]`` for every ``lanes/*`` feature; ``lanes/mask`` ``[B, L]``.
+* ``lane_graph/<rel>``: ``[B, E, 2]`` node-index pairs (per scene, node = segment * 10 + k) and
+  ``lane_graph/<rel>_mask`` ``[B, E]``.
+* ``scene/origin`` ``[B, 2]``, ``scene/rot`` ``[B, 2, 2]`` (float64), ``scene/mirrored`` ``[B]``.
+* ``rpe`` ``[B, 5, A + L, A + L]`` over tokens [agents 0..A-1, lanes 0..L-1], when
+  ``with_rpe``. Padded tokens have zero centre and heading, so their rows and columns hold
+  meaningless values (not zeros): mask them with ``agents/mask`` and ``lanes/mask``.
+* non-tensor ``meta``: the list of the scenes' metadata dicts.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from torch.utils.data import DataLoader, Dataset
+
+from trajbench.data.cache import FeatureCache
+from trajbench.features.augment import MirrorMode, mirror
+from trajbench.features.builder import assemble
+from trajbench.features.rpe import relative_pose_encoding
+
+Sample = tuple[dict[str, Any], dict[str, np.ndarray]]
+
+
+class SceneDataset(Dataset):
+    """Scenes of a feature cache as ``(meta, arrays)`` samples of assembled reference tensors.
+
+    Args:
+        cache: a `FeatureCache` or its directory.
+        mirror_mode: None (no augmentation), "fixed" or "reference".
+        mirror_prob: probability that a sample is mirrored (the reference's 0.3).
+        seed: augmentation seed; the draw for (seed, epoch, index) is deterministic.
+
+    Call `set_epoch` before iterating each epoch; worker processes copy the dataset when an
+    iterator starts, so `make_loader` refuses ``persistent_workers`` with augmentation (the
+    workers would keep the first epoch's draws forever).
+    """
+
+    def __init__(self, cache: FeatureCache | str, mirror_mode: MirrorMode | None = None,
+                 mirror_prob: float = 0.3, seed: int = 0) -> None:
+        self.cache = cache if isinstance(cache, FeatureCache) else FeatureCache(cache)
+        self.config = self.cache.feature_config
+        self.layout = self.config.layout
+        self.mirror_mode = mirror_mode
+        self.mirror_prob = mirror_prob
+        self.seed = seed
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return len(self.cache)
+
+    def __getitem__(self, index: int) -> Sample:
+        meta, prims = dict(self.cache.meta(index)), self.cache.arrays(index)
+        ac = sc = prims
+        mirrored = False
+        if self.mirror_mode is not None:
+            rng = np.random.default_rng([self.seed, self.epoch, index])
+            mirrored = bool(rng.random() < self.mirror_prob)
+            if mirrored:
+                ac, sc = mirror(prims, self.layout, self.mirror_mode)
+        meta["mirrored"] = mirrored
+        return meta, assemble(ac, self.config, sc)
+
+
+def _pad(parts: Sequence[np.ndarray], width: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Stack ragged ``[n_i, ...]`` arrays into zero-padded ``[B, width, ...]`` plus a mask."""
+    counts = np.array([len(p) for p in parts])
+    flat = torch.from_numpy(np.concatenate(parts, axis=0))
+    b = len(parts)
+    rows = np.repeat(np.arange(b), counts)
+    cols = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+    index = torch.from_numpy(rows * width + cols)
+    out = flat.new_zeros((b * width,) + tuple(flat.shape[1:]))
+    out[index] = flat
+    mask = torch.zeros(b * width, dtype=torch.bool)
+    mask[index] = True
+    return out.view((b, width) + tuple(flat.shape[1:])), mask.view(b, width)
+
+
+def collate_scenes(samples: Sequence[Sample], with_rpe: bool = True) -> TensorDict:
+    """Pad a list of samples into one `TensorDict` (layout in the module docstring)."""
+    metas = [m for m, _ in samples]
+    arrays = [a for _, a in samples]
+    b = len(samples)
+    data: dict[str, Any] = {}
+    groups: dict[str, int] = {}
+    for prefix in ("agents", "lanes"):
+        counts = [len(a[f"{prefix}/ctrs"]) for a in arrays]
+        groups[prefix] = max(max(counts), 1)
+    for key in arrays[0]:
+        prefix, name = key.split("/", 1)
+        parts = [a[key] for a in arrays]
+        if prefix in groups:
+            data[key], mask = _pad(parts, groups[prefix])
+            data[f"{prefix}/mask"] = mask
+        elif prefix == "lane_graph":
+            width = max(max(len(p) for p in parts), 1)
+            data[key], data[f"{key}_mask"] = _pad([p.astype(np.int64) for p in parts], width)
+        else:
+            data[key] = torch.from_numpy(np.stack(parts))
+    data["scene/mirrored"] = torch.tensor([bool(m.get("mirrored", False)) for m in metas])
+    if with_rpe:
+        ctrs = torch.cat([data["agents/ctrs"], data["lanes/ctrs"]], dim=1)
+        vecs = torch.cat([data["agents/vecs"], data["lanes/vecs"]], dim=1)
+        data["rpe"] = relative_pose_encoding(ctrs, vecs)
+    nested: dict[str, Any] = {}
+    for key, value in data.items():
+        node = nested
+        *parents, leaf = key.split("/")
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[leaf] = value
+    td = TensorDict(nested, batch_size=[b])
+    td.set_non_tensor("meta", metas)
+    return td
+
+
+def make_loader(dataset: SceneDataset, batch_size: int, shuffle: bool = False,
+                num_workers: int = 0, with_rpe: bool = True, seed: int = 0,
+                **kwargs: Any) -> DataLoader:
+    """A `DataLoader` over `dataset` that yields padded `TensorDict` batches."""
+    if kwargs.get("persistent_workers") and dataset.mirror_mode is not None:
+        raise ValueError("persistent_workers would freeze the augmentation epoch; leave it off")
+    generator = torch.Generator().manual_seed(seed)
+    return DataLoader(dataset, batch_size=batch_size, shuffle=shuffle, num_workers=num_workers,
+                      collate_fn=functools.partial(collate_scenes, with_rpe=with_rpe),
+                      generator=generator, **kwargs)

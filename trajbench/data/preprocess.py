@@ -1,0 +1,200 @@
+"""``trajbench preprocess``: scenario files → feature cache, in parallel, resumable, fault-tolerant.
+
+Scenario files are sorted and cut into shards of ``shard_size``; each worker process loads,
+featurises and writes whole shards (`trajbench.data.cache.write_shard`, atomic). A scenario
+that fails (`SceneError` from the adapter or the feature builder, or any unexpected exception)
+is recorded in its shard with the file and the reason and skipped; the run continues. A broken
+set-up (`DatasetConfigError` such as a missing AV1 map, `OSError`, `MemoryError`) stops the run
+without writing the shard, so that the resumed run retries it. Re-running with the same
+arguments skips every shard already written, so a run killed at any point (even ``kill -9``)
+resumes where it stopped. ``index.json`` is written last and marks the cache complete.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import multiprocessing
+import os
+import time
+from collections import Counter
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from tqdm.auto import tqdm
+
+import trajbench
+from trajbench.adapter import DatasetAdapter, DatasetConfigError
+from trajbench.data.cache import (
+    cache_version,
+    code_version,
+    inputs_digest,
+    read_shard_metadata,
+    shard_path,
+    write_shard,
+)
+from trajbench.features.builder import build_primitives
+from trajbench.features.config import FeatureConfig
+from trajbench.io import atomic_write_text, remove_stale_temp_files
+from trajbench.scene import SceneError
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class PreprocessReport:
+    """What a preprocess run did."""
+
+    cache_dir: Path
+    total: int
+    succeeded: int
+    failed: int
+    resumed_shards: int
+    written_shards: int
+    seconds: float
+    failures: list[dict[str, str]] = field(default_factory=list)
+
+    @property
+    def reasons(self) -> Counter:
+        """Failure counts by reason (file names stripped)."""
+        return Counter(f["reason"] for f in self.failures)
+
+    def summary(self) -> str:
+        lines = [
+            f"cache: {self.cache_dir}",
+            f"scenarios: {self.total} | succeeded: {self.succeeded} | failed: {self.failed} "
+            f"| shards written: {self.written_shards}, resumed: {self.resumed_shards} "
+            f"| {self.seconds:.1f} s",
+        ]
+        for reason, n in self.reasons.most_common():
+            lines.append(f"  {n:6d} x {reason}")
+        for failure in self.failures[:5]:
+            lines.append(f"  e.g. {failure['source']}: {failure['reason']}")
+        if self.failures:
+            lines.append(f"  (all failures: {self.cache_dir / 'index.json'})")
+        return "\n".join(lines)
+
+
+def _process_shard(
+    adapter: DatasetAdapter, files: list[str], split: str, config: FeatureConfig, out: str
+) -> tuple[int, list[dict[str, str]]]:
+    """Worker: featurise `files` and write the shard at `out`; return (ok count, failures)."""
+    scenes: list[tuple[dict[str, Any], dict]] = []
+    failures: list[dict[str, str]] = []
+    for file in files:
+        try:
+            feats = build_primitives(adapter.load(Path(file), split), config)
+        except SceneError as exc:
+            failures.append({"source": exc.source, "reason": exc.reason})
+            continue
+        except (DatasetConfigError, OSError, MemoryError):
+            raise  # the set-up, not the scene, is broken: stop, write nothing, retry on resume
+        except Exception as exc:  # one bad scenario must never kill a run of thousands
+            failures.append({"source": file, "reason": f"unexpected {type(exc).__name__}: {exc}"})
+            continue
+        scenes.append((feats.meta, feats.arrays))
+    write_shard(Path(out), files, scenes, failures)
+    return len(scenes), failures
+
+
+def preprocess(
+    adapter: DatasetAdapter,
+    root: str | Path,
+    split: str,
+    out: str | Path,
+    config: FeatureConfig | None = None,
+    workers: int = 1,
+    shard_size: int = 128,
+    limit: int | None = None,
+    progress: bool = True,
+    dataset_name: str | None = None,
+) -> PreprocessReport:
+    """Featurise every scenario of `split` under `root` into a cache below `out`.
+
+    Args:
+        adapter: the dataset adapter (from ``DATASETS.get(name).build(...)``).
+        root, split: where the scenario files are (``adapter.scenario_files(root, split)``).
+        out: parent folder; the cache is ``out/<dataset>-<split>-<version>``.
+        config: feature layout (default: the adapter's preset).
+        workers: worker processes (1 runs in this process).
+        shard_size: scenario files per shard.
+        limit: only the first `limit` files (smoke runs).
+    """
+    t0 = time.perf_counter()
+    name = dataset_name or adapter.name
+    files = [str(p) for p in adapter.scenario_files(Path(root), split)]
+    config = config or FeatureConfig.for_dataset(adapter.data_format(Path(root), split))
+    if limit is not None:
+        files = files[:limit]
+    version = cache_version(adapter.fingerprint(), config)
+    cache_dir = Path(out) / f"{name}-{split}-{version}-{inputs_digest(files, shard_size)}"
+    (cache_dir / "shards").mkdir(parents=True, exist_ok=True)
+    (cache_dir / "index.json").unlink(missing_ok=True)  # complete again only when we finish
+    remove_stale_temp_files(cache_dir / "shards")
+    remove_stale_temp_files(cache_dir)
+    atomic_write_text(cache_dir / "config.json", json.dumps({
+        "dataset": name, "adapter": adapter.fingerprint(), "root": str(root), "split": split,
+        "feature_config": config.to_dict(), "code_version": code_version(),
+        "trajbench_version": trajbench.__version__, "num_files": len(files),
+        "shard_size": shard_size,
+    }, indent=2))
+
+    chunks = [files[i : i + shard_size] for i in range(0, len(files), shard_size)]
+    todo, resumed = [], 0
+    for i, chunk in enumerate(chunks):
+        meta = read_shard_metadata(shard_path(cache_dir, i))
+        if meta is not None and meta["files"] == chunk:
+            resumed += 1
+        else:
+            todo.append(i)
+
+    pending = set(todo)
+    already = sum(len(c) for i, c in enumerate(chunks) if i not in pending)
+    bar = tqdm(total=len(files), initial=already, desc=f"preprocess {name}/{split}",
+               unit="scene", disable=not progress)
+    if workers <= 1 or len(todo) <= 1:
+        for i in todo:
+            _, fails = _process_shard(adapter, chunks[i], split, config,
+                                      str(shard_path(cache_dir, i)))
+            bar.update(len(chunks[i]))
+            bar.set_postfix(failed=len(fails))
+    else:
+        ctx = multiprocessing.get_context("fork" if os.name == "posix" else "spawn")
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx)
+        try:
+            futures = {pool.submit(_process_shard, adapter, chunks[i], split, config,
+                                   str(shard_path(cache_dir, i))): i for i in todo}
+            for fut in as_completed(futures):
+                fut.result()
+                bar.update(len(chunks[futures[fut]]))
+        except BaseException:
+            pool.shutdown(wait=False, cancel_futures=True)
+            bar.close()
+            raise
+        pool.shutdown()
+    bar.close()
+    return _finish(cache_dir, chunks, resumed, len(todo), time.perf_counter() - t0)
+
+
+def _finish(cache_dir: Path, chunks: list[list[str]], resumed: int, written: int,
+            seconds: float) -> PreprocessReport:
+    """Read back every shard's metadata, write ``index.json`` and build the report."""
+    shards, failures, ok = [], [], 0
+    for i, chunk in enumerate(chunks):
+        path = shard_path(cache_dir, i)
+        meta = read_shard_metadata(path)
+        if meta is None or meta["files"] != chunk:
+            raise RuntimeError(f"{path}: shard missing after preprocessing")
+        shards.append({"file": str(path.relative_to(cache_dir)), "scenes": len(meta["scenes"]),
+                       "failed": len(meta["failures"])})
+        failures.extend(meta["failures"])
+        ok += len(meta["scenes"])
+    total = sum(len(c) for c in chunks)
+    atomic_write_text(cache_dir / "index.json", json.dumps({
+        "scenes": ok, "failed": len(failures), "total": total, "shards": shards,
+        "failures": failures,
+    }, indent=1))
+    return PreprocessReport(cache_dir, total, ok, len(failures), resumed, written, seconds,
+                            failures)

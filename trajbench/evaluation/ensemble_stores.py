@@ -1,0 +1,132 @@
+"""K-means ensembles of prediction stores of one split (reference section 8).
+
+`ensemble_stores` aligns M stores row by row (refusing different datasets, splits, scenarios or
+tracks) and clusters their pooled modes with `trajbench.ensemble`: per track, or whole worlds per
+scenario for AV2 multi-world. Trajectories stay in the **city frame**.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+from trajbench.ensemble import kmeans_ensemble, kmeans_ensemble_worlds
+from trajbench.evaluation.store import (
+    PredictionStore,
+    Provenance,
+    match_pairs,
+    pair_codes,
+    scenario_slots,
+)
+from trajbench.scene import TrackCategory
+
+#: scenarios per chunk of multi-world ensembling (bounds the padded [S, A, M*K, T, 2] copy)
+WORLD_CHUNK = 1024
+#: tracks per chunk of the per-track ensemble (bounds the pooled [R, M*K, T, 2] copy)
+ENSEMBLE_CHUNK_ROWS = 1 << 16
+
+
+def _check_compatible(stores: Sequence[PredictionStore]) -> None:
+    if len(stores) < 1:
+        raise ValueError("ensemble_stores needs at least one store")
+    ref = stores[0]
+    for i, st in enumerate(stores[1:], start=1):
+        pa, pb = ref.provenance, st.provenance
+        if (pa.dataset, pa.split) != (pb.dataset, pb.split):
+            raise ValueError(f"store {i} is {pb.dataset}/{pb.split}, store 0 is "
+                             f"{pa.dataset}/{pa.split}: cannot ensemble different splits")
+        if st.trajs.shape[1:] != ref.trajs.shape[1:]:
+            raise ValueError(f"store {i} has [K, T, 2] = {st.trajs.shape[1:]}, store 0 has "
+                             f"{ref.trajs.shape[1:]}")
+        if not np.array_equal(st.scenarios(), ref.scenarios()):
+            diff = np.setxor1d(st.scenarios(), ref.scenarios())
+            raise ValueError(f"store {i} covers other scenarios than store 0 ({len(diff)} "
+                             f"differ, e.g. {diff[:3].tolist()})")
+        mine, theirs = pair_codes(ref.pairs(), st.pairs())
+        if not np.array_equal(np.sort(mine), np.sort(theirs)):
+            raise ValueError(f"store {i} has other (scenario, track) rows than store 0 "
+                             f"({len(st)} vs {len(ref)} rows)")
+
+
+def ensemble_stores(
+    stores: Sequence[PredictionStore],
+    k: int = 6,
+    features: str | Sequence[int] = "endpoint",
+    init: str = "kmeans++",
+    seed: int = 0,
+    multi_world: bool = False,
+    reference_model: int = 0,
+) -> PredictionStore:
+    """Probability-weighted K-means ensemble of M stores of one split (reference section 8).
+
+    Per track (``multi_world=False``, `kmeans_ensemble`): the M*K city-frame modes are pooled
+    and clustered into `k` modes. ``multi_world=True`` (`kmeans_ensemble_worlds`) clusters
+    whole worlds of each scenario (world probabilities = each store's focal row, features over
+    its FOCAL and SCORED tracks); every row of a scenario then gets the world probabilities.
+    `features`: ``"endpoint"`` (alias ``"endpoints"``), ``"trajectory"`` or step indices.
+    Raises ``ValueError`` for stores of different datasets, splits, scenarios or tracks.
+    The result's provenance: predictor ``"ensemble"``, ``extra["members"]`` = the members'.
+    """
+    _check_compatible(stores)
+    feats = "endpoint" if features == "endpoints" else features
+    ref = stores[0]
+    aligned = [ref] + [st.take(match_pairs(st.pairs(), ref.pairs())) for st in stores[1:]]
+    opts = dict(k=k, num_models=len(stores), features=feats, init=init, seed=seed,
+                reference_model=reference_model)
+    trajs = np.zeros((len(ref), k, ref.num_steps, 2))
+    probs = np.zeros((len(ref), k))
+    if multi_world:
+        _ensemble_worlds(aligned, opts, trajs, probs)
+    else:
+        for r0 in range(0, len(ref), ENSEMBLE_CHUNK_ROWS):  # bounds the pooled copy
+            r1 = min(len(ref), r0 + ENSEMBLE_CHUNK_ROWS)
+            trajs[r0:r1], probs[r0:r1] = kmeans_ensemble(
+                np.concatenate([s.trajs[r0:r1] for s in aligned], axis=1),
+                np.concatenate([s.probs[r0:r1] for s in aligned], axis=1), **opts)
+    params = {"k": k, "features": feats if isinstance(feats, str) else list(feats),
+              "init": init, "seed": seed, "multi_world": multi_world,
+              "reference_model": reference_model}
+    members = [s.provenance.to_dict() for s in stores]
+    digest = hashlib.sha256(json.dumps([params, [m["config_hash"] for m in members],
+                                        [m["run_id"] for m in members]]).encode()).hexdigest()
+    prov = Provenance(dataset=ref.provenance.dataset, split=ref.provenance.split,
+                      predictor="ensemble", config_hash=digest[:16],
+                      extra={"members": members, "ensemble": params})
+    return PredictionStore(ref.scenario_ids, ref.track_ids, ref.categories, trajs, probs, prov)
+
+
+def _ensemble_worlds(aligned: Sequence[PredictionStore], opts: Mapping[str, Any],
+                     trajs: np.ndarray, probs: np.ndarray) -> None:
+    """Multi-world ensemble of row-aligned stores into ``trajs [R, k, T, 2]``, ``probs [R, k]``.
+
+    Scenarios are independent, so they are processed in chunks of `WORLD_CHUNK`.
+    """
+    ref = aligned[0]
+    uniq, scen, slot = scenario_slots(ref.scenario_ids)
+    s = len(uniq)
+    is_focal = ref.categories == TrackCategory.FOCAL
+    focal_of = np.full(s, -1, dtype=np.int64)
+    focal_of[scen[is_focal]] = np.flatnonzero(is_focal)
+    if np.any(focal_of < 0):
+        raise ValueError(f"multi-world ensembling needs a focal row per scenario; scenario "
+                         f"{uniq[focal_of < 0][0]} has none")
+    m, kk, t = len(aligned), ref.num_modes, ref.num_steps
+    for c0 in range(0, s, WORLD_CHUNK):  # rows are grouped by scenario: chunks are row ranges
+        c1 = min(s, c0 + WORLD_CHUNK)
+        r0, r1 = np.searchsorted(scen, [c0, c1])
+        sc, sl = scen[r0:r1] - c0, slot[r0:r1]
+        pooled = np.zeros((c1 - c0, int(sl.max()) + 1, m * kk, t, 2))
+        for i, st in enumerate(aligned):  # loop over the M members only
+            pooled[sc, sl, i * kk:(i + 1) * kk] = st.trajs[r0:r1]
+        world_p = np.concatenate([st.probs[focal_of[c0:c1]] for st in aligned], axis=1)
+        scored = np.zeros(pooled.shape[:2], dtype=bool)
+        scored[sc, sl] = ref.categories[r0:r1] >= TrackCategory.SCORED
+        out, p = kmeans_ensemble_worlds(pooled, world_p, scored, **opts)
+        trajs[r0:r1], probs[r0:r1] = out[sc, sl], p[sc]
+
+
+__all__ = ["ensemble_stores"]

@@ -1,0 +1,317 @@
+"""Scores of a prediction store against the ground truth of its split.
+
+Ground truth comes from `trajbench.evaluation.ground_truth` (`load_ground_truth`, city frame)
+and ensembles of stores from `trajbench.evaluation.ensemble_stores`; both are re-exported here.
+
+* `score_store` scores a `PredictionStore` against a `GroundTruth` with the metric core
+  (`trajbench.metrics`), never re-implementing a metric:
+
+  - ``"av1"``: the AV1 evaluator: focal track, top-K by probability **renormalised**, minADE of
+    the min-FDE mode, miss at 2 m (`displacement_metrics(..., renormalize=True)`);
+  - ``"av2"``: AV2 single-agent: the same reduction with the probabilities **as given**
+    (`renormalize=False`, av2's ``compute_brier_fde`` default);
+  - ``"av2_multi"``: AV2 multi-world (`world_metrics`) over the scored tracks (FOCAL and
+    SCORED). World k is mode k of every scored track; **the world probabilities are the focal
+    row's probabilities** (the store keeps per-track probabilities; a joint predictor writes the
+    same vector on every row). With a budget ``k`` smaller than the store's K the ``k`` most
+    probable worlds are kept (stable ties), probabilities not renormalised.
+
+  Means are exact (`MetricAccumulator`); every metric name carries the budget suffix
+  (``min_fde_k6``). The single-agent protocols score the focal track by default
+  (``agents="scored"`` / ``"all"`` score more tracks, with a per-category breakdown).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import torch
+
+from trajbench.evaluation.ensemble_stores import ensemble_stores
+from trajbench.evaluation.ground_truth import (
+    GroundTruth,
+    category_mask,
+    load_ground_truth,
+    scene_ground_truth,
+)
+from trajbench.evaluation.store import (
+    PredictionStore,
+    match_pairs,
+    scenario_slots,
+)
+from trajbench.metrics import (
+    MISS_THRESHOLD,
+    MetricAccumulator,
+    bin_labels,
+    constant_velocity_error,
+    difficulty_bins,
+    displacement_metrics,
+    track_category_labels,
+    world_metrics,
+)
+from trajbench.scene import TrackCategory
+
+PROTOCOLS = ("av1", "av2", "av2_multi")
+GROUPS = ("category", "object_type", "city", "difficulty")
+#: default difficulty-bin edges (m) of the model-free constant-velocity FDE
+DIFFICULTY_EDGES = (1.0, 2.0, 4.0, 8.0)
+#: per-scenario world metrics that are averaged over scenarios
+WORLD_KEYS = ("avg_min_ade", "avg_min_fde", "actor_mr", "avg_brier_min_fde",
+              "actor_collision_rate")
+#: scenarios per chunk of multi-world scoring (bounds the padded [S, A, K, T, 2] copy)
+WORLD_CHUNK = 1024
+
+
+def _budgets(k: int | Sequence[int]) -> list[int]:
+    ks = [k] if isinstance(k, int) else [int(v) for v in k]
+    if not ks or min(ks) < 1:
+        raise ValueError(f"k must be >= 1, got {k}")
+    return ks
+
+
+def _match(store: PredictionStore, gt: GroundTruth, rows: np.ndarray, allow_missing: bool,
+           what: str) -> np.ndarray:
+    """Store row of every ground-truth row in `rows` (-1 where the store has none)."""
+    idx = match_pairs(store.pairs(), (gt.scenario_ids[rows], gt.track_ids[rows]))
+    missing = idx < 0
+    if missing.any() and not allow_missing:
+        first = rows[np.flatnonzero(missing)[0]]
+        raise ValueError(
+            f"{int(missing.sum())} track(s) to score ({what}) have no prediction "
+            f"(e.g. scenario {gt.scenario_ids[first]}, track {gt.track_ids[first]}); pass "
+            f"allow_missing=True to score the rest")
+    return idx
+
+
+def _missing_report(store: PredictionStore, gt: GroundTruth, rows: np.ndarray,
+                    idx: np.ndarray, dropped: np.ndarray) -> dict[str, Any]:
+    gt_scen = np.unique(gt.scenario_ids[rows])
+    return {
+        "scenarios": sorted(np.unique(gt.scenario_ids[rows[idx < 0]]).tolist()),
+        "tracks": int((idx < 0).sum()),
+        "scenarios_dropped": sorted(np.unique(dropped).tolist()),
+        "not_in_ground_truth": sorted(np.setdiff1d(store.scenarios(), gt_scen).tolist()),
+    }
+
+
+def _labels(gt: GroundTruth, rows: np.ndarray, groups: Sequence[str],
+            edges: Sequence[float]) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Group labels ``{name: [N]}`` of the ground-truth rows and their CV-FDE difficulty ``[N]``."""
+    cv = constant_velocity_error(
+        torch.from_numpy(gt.history[rows]), torch.from_numpy(gt.future[rows]),
+        history_valid=torch.from_numpy(gt.history_valid[rows]),
+        valid=torch.from_numpy(gt.valid[rows]))
+    out: dict[str, np.ndarray] = {}
+    for name in groups:
+        if name == "category":
+            out[name] = track_category_labels(gt.categories[rows])
+        elif name == "object_type":
+            out[name] = gt.object_types[rows]
+        elif name == "city":
+            uniq, inv = np.unique(gt.scenario_ids[rows], return_inverse=True)
+            out[name] = np.array([gt.cities[s] for s in uniq.tolist()], dtype=str)[inv]
+        elif name == "difficulty":
+            bins, e = difficulty_bins(cv, edges=list(edges))
+            out[name] = bin_labels(bins, e)
+        else:
+            raise ValueError(f"unknown group {name!r}; expected some of {GROUPS}")
+    return out, cv.numpy()
+
+
+def _floats(values: torch.Tensor | np.ndarray) -> list[float]:
+    arr = values.detach().cpu().numpy() if isinstance(values, torch.Tensor) else values
+    return [float(v) for v in np.asarray(arr, dtype=np.float64).reshape(-1)]
+
+
+def score_store(
+    store: PredictionStore,
+    gt: GroundTruth,
+    protocol: str = "av1",
+    k: int | Sequence[int] = (6, 1),
+    groups: Sequence[str] = ("city", "difficulty"),
+    *,
+    agents: str = "focal",
+    allow_missing: bool = False,
+    miss_threshold: float = MISS_THRESHOLD,
+    difficulty_edges: Sequence[float] = DIFFICULTY_EDGES,
+) -> dict[str, Any]:
+    """Score `store` against `gt` under `protocol` (module docstring); a JSON-able dict.
+
+    Args:
+        k: mode (world) budgets; every metric name gets the suffix ``_k{k}``.
+        groups: breakdowns, some of `GROUPS` (``difficulty`` = bins of the model-free
+            constant-velocity FDE, `trajbench.metrics.constant_velocity_error`, with
+            `difficulty_edges`; for ``av2_multi`` the labels are the focal track's).
+        agents: single-agent protocols only: the ground-truth tracks scored (``"focal"``,
+            ``"scored"``, ``"all"``); `gt` must hold them.
+        allow_missing: score what has predictions instead of raising on a track without one
+            (``av2_multi`` then drops the scenarios with a missing scored track).
+
+    Returns:
+        ``{"protocol", "num_scenarios", "num_tracks", "k", "conventions", "metrics" (overall
+        means, with ``n``), "breakdowns" ({group: {label: means}}), "omitted" (NaN counts),
+        "missing" ({"scenarios", "tracks", "scenarios_dropped", "not_in_ground_truth"}),
+        "per_scenario" ({"scenario_ids": [...], metric: [...]} of the focal track, or of the
+        worlds for av2_multi, plus ``cv_fde``), "provenance", "accumulator" (state_dict)}``.
+        Float values may be NaN / inf (Python's json writes and reads them).
+    """
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"protocol must be one of {PROTOCOLS}, got {protocol!r}")
+    ks = _budgets(k)
+    if store.num_steps != gt.num_steps:
+        raise ValueError(f"the store predicts {store.num_steps} steps, the ground truth has "
+                         f"{gt.num_steps}")
+    if max(ks) > store.num_modes:
+        raise ValueError(f"budget k = {max(ks)} exceeds the store's {store.num_modes} modes")
+    if protocol == "av2_multi":
+        result = _score_worlds(store, gt, ks, groups, allow_missing, miss_threshold,
+                               difficulty_edges)
+    else:
+        result = _score_single(store, gt, protocol, ks, groups, agents, allow_missing,
+                               miss_threshold, difficulty_edges)
+    result["provenance"] = store.provenance.to_dict()
+    return result
+
+
+def _score_single(store, gt, protocol, ks, groups, agents, allow_missing, miss_threshold,
+                  edges) -> dict[str, Any]:
+    all_rows = np.flatnonzero(category_mask(gt.categories, agents))
+    all_idx = _match(store, gt, all_rows, allow_missing, agents)
+    ok = all_idx >= 0
+    rows, idx = all_rows[ok], all_idx[ok]
+    dropped = np.setdiff1d(gt.scenario_ids[all_rows], gt.scenario_ids[rows])
+    acc = MetricAccumulator()
+    labels, cv = _labels(gt, rows, groups, edges)
+    metrics: dict[str, torch.Tensor] = {}
+    if len(rows):
+        metrics = displacement_metrics(
+            torch.from_numpy(store.trajs[idx]), torch.from_numpy(gt.future[rows]),
+            torch.from_numpy(store.probs[idx]), k=ks, valid=torch.from_numpy(gt.valid[rows]),
+            miss_threshold=miss_threshold, renormalize=protocol == "av1")
+        acc.update(metrics, groups=labels)
+    focal = gt.categories[rows] == TrackCategory.FOCAL
+    per_scenario: dict[str, list] = {"scenario_ids": gt.scenario_ids[rows[focal]].tolist()}
+    per_scenario.update({name: _floats(v.numpy()[focal]) for name, v in metrics.items()})
+    per_scenario["cv_fde"] = _floats(cv[focal])
+    missing = _missing_report(store, gt, all_rows, all_idx, dropped)
+    conventions = {"tracks": agents, "renormalize": protocol == "av1",
+                   "miss_threshold": miss_threshold, "best_mode": "min FDE among the top-k"}
+    return _result(protocol, ks, acc, len(np.unique(gt.scenario_ids[rows])), len(rows),
+                   conventions, missing, per_scenario)
+
+
+def _result(protocol, ks, acc, num_scenarios, num_tracks, conventions, missing, per_scenario,
+            extra_metrics: Mapping[str, float] | None = None) -> dict[str, Any]:
+    computed = acc.compute()
+    overall = dict(computed["overall"])
+    overall.update(extra_metrics or {})
+    return {
+        "protocol": protocol,
+        "num_scenarios": int(num_scenarios),
+        "num_tracks": int(num_tracks),
+        "k": list(ks),
+        "conventions": conventions,
+        "metrics": overall,
+        "breakdowns": computed["by"],
+        "omitted": acc.omitted()["overall"],
+        "missing": missing,
+        "per_scenario": per_scenario,
+        "accumulator": acc.state_dict(),
+    }
+
+
+def _top_worlds(probs: torch.Tensor, budget: int) -> torch.Tensor:
+    """``[S, budget]`` indices of the most probable worlds (stable: ties keep the lower index)."""
+    return torch.sort(probs, dim=1, descending=True, stable=True).indices[:, :budget]
+
+
+def _world_chunk(store: PredictionStore, gt: GroundTruth, rows: np.ndarray, idx: np.ndarray,
+                 scen: np.ndarray, slot: np.ndarray, focal_idx: np.ndarray, ks: Sequence[int],
+                 miss_threshold: float) -> dict[str, torch.Tensor]:
+    """World metrics ``{name: [S]}`` of the scenarios ``0..S-1`` of one chunk.
+
+    `rows` / `idx`: ground-truth / store rows of the chunk's scored tracks, `scen` / `slot` their
+    scenario (0-based in the chunk) and actor slot, `focal_idx [S]` the store row of each focal.
+    """
+    s, a = int(scen.max()) + 1, int(slot.max()) + 1
+    t = store.num_steps
+    pred = torch.zeros((s, a, store.num_modes, t, 2), dtype=torch.float64)
+    future = torch.zeros((s, a, t, 2), dtype=torch.float64)
+    valid = torch.zeros((s, a, t), dtype=torch.bool)
+    scored = torch.zeros((s, a), dtype=torch.bool)
+    si, ai = torch.from_numpy(scen), torch.from_numpy(slot)
+    pred[si, ai] = torch.from_numpy(store.trajs[idx])
+    future[si, ai] = torch.from_numpy(gt.future[rows])
+    valid[si, ai] = torch.from_numpy(gt.valid[rows])
+    scored[si, ai] = True
+    world_p = torch.from_numpy(store.probs[focal_idx])  # the focal row's probabilities
+    out: dict[str, torch.Tensor] = {}
+    for budget in ks:
+        top = _top_worlds(world_p, budget)  # [S, b]
+        gather = top[:, None, :, None, None].expand(s, a, budget, t, 2)
+        res = world_metrics(pred.gather(2, gather), future, world_p.gather(1, top), scored,
+                            valid=valid, miss_threshold=miss_threshold)
+        out.update({f"{key}_k{budget}": res[key] for key in WORLD_KEYS})
+        out[f"best_world_k{budget}"] = top.gather(1, res["best_world"][:, None])[:, 0]
+        out["num_scored"] = res["num_scored"]
+    return out
+
+
+def _score_worlds(store, gt, ks, groups, allow_missing, miss_threshold, edges) -> dict[str, Any]:
+    all_rows = np.flatnonzero(category_mask(gt.categories, "scored"))
+    all_idx = _match(store, gt, all_rows, allow_missing, "scored")
+    bad = np.unique(gt.scenario_ids[all_rows[all_idx < 0]])
+    keep = ~np.isin(gt.scenario_ids[all_rows], bad)
+    rows, idx = all_rows[keep], all_idx[keep]
+    uniq, scen, slot = scenario_slots(gt.scenario_ids[rows])
+    s = len(uniq)
+    is_focal = gt.categories[rows] == TrackCategory.FOCAL
+    focal_of = np.full(s, -1, dtype=np.int64)
+    focal_of[scen[is_focal]] = np.flatnonzero(is_focal)
+    if np.any(focal_of < 0):
+        raise ValueError(f"scenario {uniq[focal_of < 0][0]} has no focal track in the ground "
+                         f"truth (load it with tracks='scored')")
+    parts: list[dict[str, torch.Tensor]] = []
+    for c0 in range(0, s, WORLD_CHUNK):  # rows are grouped by scenario: chunks are row ranges
+        c1 = min(s, c0 + WORLD_CHUNK)
+        r0, r1 = np.searchsorted(scen, [c0, c1])
+        parts.append(_world_chunk(store, gt, rows[r0:r1], idx[r0:r1], scen[r0:r1] - c0,
+                                  slot[r0:r1], idx[focal_of[c0:c1]], ks, miss_threshold))
+    per = {key: torch.cat([p[key] for p in parts]) for key in parts[0]} if parts else {}
+    metrics = {key: v for key, v in per.items()
+               if not key.startswith(("best_world", "num_scored"))}
+    labels, cv = _labels(gt, rows[focal_of], groups, edges)
+    acc = MetricAccumulator()
+    if metrics:
+        acc.update(metrics, groups=labels)
+    per_scenario: dict[str, list] = {"scenario_ids": uniq.tolist()}
+    per_scenario.update({key: _floats(v) for key, v in metrics.items()})
+    pooled: dict[str, float] = {}
+    for budget in ks if per else []:
+        per_scenario[f"best_world_k{budget}"] = per[f"best_world_k{budget}"].tolist()
+        num = per["num_scored"]
+        misses = torch.nansum(per[f"actor_mr_k{budget}"] * num).round()
+        pooled[f"actor_mr_pooled_k{budget}"] = float(misses / num.sum())
+    per_scenario["num_scored"] = np.bincount(scen, minlength=s).tolist()
+    per_scenario["cv_fde"] = _floats(cv)
+    missing = _missing_report(store, gt, all_rows, all_idx, bad)
+    conventions = {"tracks": "scored", "world_probabilities": "focal row",
+                   "renormalize": False, "miss_threshold": miss_threshold,
+                   "best_world": "min mean FDE, used for every metric",
+                   "actor_mr": "mean over scenarios; actor_mr_pooled_k*: pooled over actors"}
+    return _result("av2_multi", ks, acc, s, len(rows), conventions, missing, per_scenario,
+                   pooled)
+
+
+__all__ = [
+    "DIFFICULTY_EDGES",
+    "GROUPS",
+    "PROTOCOLS",
+    "GroundTruth",
+    "ensemble_stores",
+    "load_ground_truth",
+    "scene_ground_truth",
+    "score_store",
+]

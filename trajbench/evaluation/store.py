@@ -1,0 +1,510 @@
+"""The prediction store: K city-frame trajectories per (scenario, track), with their provenance.
+
+Everything downstream of a predictor (scoring, ensembling, submissions, plots) reads this one
+format. A `PredictionStore` holds one row per (scenario, track):
+
+* ``scenario_ids [R]`` and ``track_ids [R]`` (str), unique pairs;
+* ``categories [R]`` int8 `trajbench.scene.TrackCategory` values (FOCAL 3, SCORED 2, UNSCORED 1,
+  FRAGMENT 0);
+* ``trajs [R, K, T, 2]`` float64, **city frame** (metres);
+* ``probs [R, K]`` float64 (finite, >= 0; a predictor's softmax sums to 1 per row);
+* ``provenance``: dataset, split, predictor, run, checkpoint, config hash, time, extras.
+
+**Row order** (canonical, applied on construction): rows are grouped by scenario, scenarios in
+ascending string order of their ids; inside a scenario rows keep the order they were given in
+(for `PredictionStore.from_batch` the predictor's agent-slot order, focal first). The sort is
+stable, so building a store from rows in any scenario order gives the same store.
+
+**On disk** (`write` / `read`): one Parquet file (pyarrow, no pickle) with columns
+``scenario_id`` (string), ``track_id`` (string), ``category`` (int8), ``trajs``
+(fixed-size list of K*T*2 float64) and ``probs`` (fixed-size list of K float64); the schema
+metadata key ``trajbench`` holds JSON ``{"format", "version", "K", "T", "provenance"}``. Reading
+the trajectories back is one reshape of the Arrow buffer, so the arrays of a freshly read store
+are read-only views (copy before writing into them). Writes are atomic: a temporary file in the
+same folder, fsync, rename.
+
+Non-finite trajectories are allowed (a broken predictor's output must be scoreable: the metric
+core counts such modes as infinitely bad); non-finite or negative probabilities are not.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import torch
+
+from trajbench.io import durable_replace, temp_path
+from trajbench.scene import TrackCategory
+
+FORMAT = "trajbench-predictions"
+VERSION = 1
+METADATA_KEY = b"trajbench"
+ONLY = ("all", "scored", "focal")
+
+ArrayLike = np.ndarray | torch.Tensor
+
+
+class StoreError(ValueError):
+    """A file that is not a readable prediction store; the message names the file."""
+
+
+def _now() -> str:
+    return _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
+
+
+@dataclass(frozen=True)
+class Provenance:
+    """Where a store's predictions come from. ``extra`` must be JSON-serialisable."""
+
+    dataset: str
+    split: str
+    predictor: str
+    run_id: str = ""
+    checkpoint: str = ""
+    config_hash: str = ""
+    created: str = field(default_factory=_now)
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        try:
+            json.dumps(self.extra, allow_nan=False)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"provenance extra must be plain JSON: {exc}") from exc
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> Provenance:
+        known = {f: data[f] for f in cls.__dataclass_fields__ if f in data}
+        missing = {"dataset", "split", "predictor"} - set(known)
+        if missing:
+            raise ValueError(f"provenance lacks {sorted(missing)}")
+        return cls(**known)
+
+
+@dataclass(frozen=True)
+class PaddedScenes:
+    """A store's rows of S scenarios as padded arrays (slot order = the store's row order).
+
+    ``trajs [S, A, K, T, 2]`` city frame (0 in padded slots), ``probs [S, A, K]``,
+    ``mask [S, A]`` bool, ``categories [S, A]`` int8 (-1 in padded slots), ``track_ids [S, A]``
+    (object, "" in padded slots), ``rows [S, A]`` int64 store row (-1 in padded slots).
+    """
+
+    scenario_ids: np.ndarray
+    trajs: np.ndarray
+    probs: np.ndarray
+    mask: np.ndarray
+    categories: np.ndarray
+    track_ids: np.ndarray
+    rows: np.ndarray
+
+
+def _numpy(x: ArrayLike | Sequence) -> np.ndarray:
+    if isinstance(x, torch.Tensor):
+        return x.detach().cpu().numpy()
+    return np.asarray(x)
+
+
+def _str_array(values: ArrayLike | Sequence) -> np.ndarray:
+    arr = np.asarray(values)
+    if arr.dtype.kind != "U":
+        arr = arr.astype(str)
+    return arr.reshape(-1)
+
+
+def row_keys(scenario_ids: np.ndarray, track_ids: np.ndarray) -> np.ndarray:
+    """``[R]`` one string key per (scenario, track) pair, for vectorised matching."""
+    return np.char.add(np.char.add(scenario_ids.astype(str), "\x1f"), track_ids.astype(str))
+
+
+def pair_codes(*pairs: tuple[np.ndarray, np.ndarray]) -> list[np.ndarray]:
+    """int64 codes of (scenario ids, track ids) pairs, consistent across all the given pairs.
+
+    Equal codes mean equal (scenario, track); cheaper to sort and match than string keys.
+    """
+    sizes = [len(sids) for sids, _ in pairs]
+    _, scen = np.unique(np.concatenate([_str_array(s) for s, _ in pairs]), return_inverse=True)
+    uniq_t, track = np.unique(np.concatenate([_str_array(t) for _, t in pairs]),
+                              return_inverse=True)
+    codes = scen.astype(np.int64) * max(len(uniq_t), 1) + track
+    return np.split(codes, np.cumsum(sizes)[:-1])
+
+
+def match_pairs(have: tuple[np.ndarray, np.ndarray],
+                wanted: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """Row of `have` (scenario ids, track ids) holding each pair of `wanted` (-1 where absent)."""
+    a, b = pair_codes(have, wanted)
+    return match_rows(a, b)
+
+
+def match_rows(keys: np.ndarray, wanted: np.ndarray) -> np.ndarray:
+    """Index into unique `keys` of every key in `wanted` (``[W]`` int64, -1 where absent)."""
+    if len(keys) == 0:
+        return np.full(len(wanted), -1, dtype=np.int64)
+    order = np.argsort(keys, kind="stable")
+    pos = np.searchsorted(keys, wanted, sorter=order).clip(0, len(keys) - 1)
+    idx = order[pos]
+    return np.where(keys[idx] == wanted, idx, -1).astype(np.int64)
+
+
+def canonical_order(scenario_ids: np.ndarray) -> np.ndarray:
+    """Stable permutation that groups rows by scenario id (ascending)."""
+    return np.argsort(scenario_ids, kind="stable")
+
+
+class TrackRows:
+    """Rows keyed by (scenario, track): ``scenario_ids [R]`` and ``track_ids [R]`` (str).
+
+    Shared by `PredictionStore` and `trajbench.evaluation.ground_truth.GroundTruth`.
+    """
+
+    scenario_ids: np.ndarray
+    track_ids: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.scenario_ids)
+
+    def pairs(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(scenario_ids, track_ids)``, for `match_pairs` / `pair_codes`."""
+        return self.scenario_ids, self.track_ids
+
+    def keys(self) -> np.ndarray:
+        """``[R]`` string keys of the (scenario, track) pairs (see `row_keys`)."""
+        return row_keys(self.scenario_ids, self.track_ids)
+
+    def scenarios(self) -> np.ndarray:
+        """Sorted unique scenario ids."""
+        return np.unique(self.scenario_ids)
+
+
+@dataclass(eq=False)
+class PredictionStore(TrackRows):
+    """K city-frame trajectories per (scenario, track); see the module docstring for the rules."""
+
+    scenario_ids: np.ndarray
+    track_ids: np.ndarray
+    categories: np.ndarray
+    trajs: np.ndarray
+    probs: np.ndarray
+    provenance: Provenance
+
+    def __post_init__(self) -> None:
+        self.scenario_ids = _str_array(self.scenario_ids)
+        self.track_ids = _str_array(self.track_ids)
+        self.categories = _numpy(self.categories)
+        self.trajs = _numpy(self.trajs)
+        self.probs = _numpy(self.probs)
+        self._validate()
+        order = canonical_order(self.scenario_ids)
+        if np.any(order != np.arange(len(order))):
+            for name in ("scenario_ids", "track_ids", "categories", "trajs", "probs"):
+                setattr(self, name, getattr(self, name)[order])
+
+    def _validate(self) -> None:
+        r = len(self.scenario_ids)
+        if not isinstance(self.provenance, Provenance):
+            raise TypeError("provenance must be a Provenance")
+        if self.trajs.ndim != 4 or self.trajs.shape[0] != r or self.trajs.shape[-1] != 2:
+            raise ValueError(f"trajs must be [R={r}, K, T, 2], got {self.trajs.shape}")
+        if self.trajs.dtype != np.float64 or self.probs.dtype != np.float64:
+            raise ValueError(f"trajs / probs must be float64, got {self.trajs.dtype} / "
+                             f"{self.probs.dtype}")
+        if self.probs.shape != self.trajs.shape[:2]:
+            raise ValueError(f"probs must be [R, K] = {self.trajs.shape[:2]}, got "
+                             f"{self.probs.shape}")
+        if self.track_ids.shape != (r,) or self.categories.shape != (r,):
+            raise ValueError(f"track_ids {self.track_ids.shape} / categories "
+                             f"{self.categories.shape} must be [R] = ({r},)")
+        if self.categories.dtype != np.int8:
+            raise ValueError(f"categories must be int8, got {self.categories.dtype}")
+        if r and (self.categories.min() < TrackCategory.FRAGMENT
+                  or self.categories.max() > TrackCategory.FOCAL):
+            raise ValueError("categories must be TrackCategory values 0..3")
+        if not np.all(np.isfinite(self.probs)) or np.any(self.probs < 0):
+            raise ValueError("probs must be finite and >= 0")
+        (codes,) = pair_codes((self.scenario_ids, self.track_ids))
+        uniq, first, counts = np.unique(codes, return_index=True, return_counts=True)
+        if len(uniq) != r:
+            i = first[np.flatnonzero(counts > 1)[0]]
+            raise ValueError(f"duplicate (scenario, track) pair: {self.scenario_ids[i]} / "
+                             f"{self.track_ids[i]} ({int((counts > 1).sum())} duplicated)")
+
+    # --- shape -----------------------------------------------------------------------------
+
+    @property
+    def num_modes(self) -> int:
+        return self.trajs.shape[1]
+
+    @property
+    def num_steps(self) -> int:
+        return self.trajs.shape[2]
+
+    # --- subsets ---------------------------------------------------------------------------
+
+    def take(self, rows: np.ndarray) -> PredictionStore:
+        """A store of the given rows (int indices or a bool mask), same provenance."""
+        return PredictionStore(self.scenario_ids[rows], self.track_ids[rows],
+                               self.categories[rows], self.trajs[rows], self.probs[rows],
+                               self.provenance)
+
+    def select(self, scenario_ids: Iterable[str] | None = None,
+               categories: Iterable[int] | None = None) -> PredictionStore:
+        """Rows of the given scenarios and / or track categories (None: no filter)."""
+        keep = np.ones(len(self), dtype=bool)
+        if scenario_ids is not None:
+            keep &= np.isin(self.scenario_ids, _str_array(list(scenario_ids)))
+        if categories is not None:
+            keep &= np.isin(self.categories, np.array([int(c) for c in categories]))
+        return self.take(keep)
+
+    def focal(self) -> PredictionStore:
+        """The FOCAL rows (one per scenario when the store covers the focal tracks)."""
+        return self.take(self.categories == TrackCategory.FOCAL)
+
+    def padded(self, scenario_ids: Sequence[str] | np.ndarray | None = None) -> PaddedScenes:
+        """Rows of `scenario_ids` (default: all, sorted) as padded ``[S, A_max, ...]`` arrays.
+
+        Raises ``KeyError`` naming the scenarios that have no row in the store.
+        """
+        wanted = self.scenarios() if scenario_ids is None else _str_array(list(scenario_ids))
+        uniq, inverse, slot = scenario_slots(self.scenario_ids)
+        counts = np.bincount(inverse, minlength=len(uniq))
+        pos = np.searchsorted(uniq, wanted).clip(0, max(len(uniq) - 1, 0))
+        found = (uniq[pos] == wanted) if len(uniq) else np.zeros(len(wanted), bool)
+        if not np.all(found):
+            missing = wanted[~found]
+            raise KeyError(f"{len(missing)} scenario(s) not in the store, e.g. {missing[:3]}")
+        s = len(wanted)
+        a = int(counts[pos].max()) if s else 0
+        out_of = np.full(len(uniq), -1, dtype=np.int64)  # store scenario -> output index
+        out_of[pos] = np.arange(s)
+        target = out_of[inverse]
+        sel = target >= 0
+        rows = np.full((s, a), -1, dtype=np.int64)
+        rows[target[sel], slot[sel]] = np.flatnonzero(sel)
+        mask = rows >= 0
+        safe = np.where(mask, rows, 0)
+        trajs = np.where(mask[..., None, None, None], self.trajs[safe], 0.0)
+        probs = np.where(mask[..., None], self.probs[safe], 0.0)
+        cats = np.where(mask, self.categories[safe], -1).astype(np.int8)
+        tids = np.where(mask, self.track_ids[safe].astype(object), "").astype(object)
+        return PaddedScenes(wanted, trajs, probs, mask, cats, tids, rows)
+
+    # --- construction ----------------------------------------------------------------------
+
+    @classmethod
+    def from_batch(
+        cls,
+        city_trajs: ArrayLike,
+        probs: ArrayLike,
+        agent_mask: ArrayLike,
+        categories: ArrayLike,
+        metas: Sequence[Mapping[str, Any]],
+        provenance: Provenance,
+        only: str = "all",
+    ) -> PredictionStore:
+        """Rows of the real agents of one padded batch.
+
+        Args:
+            city_trajs: ``[B, A, K, T, 2]`` city frame (`trajbench.forecast.forecast_to_city`).
+            probs: ``[B, A, K]``.
+            agent_mask: ``[B, A]`` bool, True for real agents (``agents/mask``).
+            categories: ``[B, A]`` `TrackCategory` values (``agents/category``).
+            metas: the B scene metadata dicts (``batch["meta"]``): ``scenario_id`` and
+                ``agent_ids`` (the real agents' track ids, in slot order).
+            only: ``"all"`` agents, ``"scored"`` (FOCAL and SCORED) or ``"focal"``.
+        """
+        if only not in ONLY:
+            raise ValueError(f"only must be one of {ONLY}, got {only!r}")
+        trajs = _numpy(city_trajs).astype(np.float64, copy=False)
+        p = _numpy(probs).astype(np.float64, copy=False)
+        mask = _numpy(agent_mask).astype(bool)
+        cats = _numpy(categories).astype(np.int8)
+        b, a = mask.shape
+        if trajs.shape[:2] != (b, a) or trajs.ndim != 5 or p.shape != trajs.shape[:3]:
+            raise ValueError(f"expected city_trajs [B, A, K, T, 2] and probs [B, A, K] for a "
+                             f"[{b}, {a}] mask, got {trajs.shape}, {p.shape}")
+        if cats.shape != (b, a) or len(metas) != b:
+            raise ValueError(f"categories {cats.shape} / {len(metas)} metas for a [{b}, {a}] mask")
+        ids = np.full((b, a), "", dtype=object)
+        sids = np.empty(b, dtype=object)
+        for i, meta in enumerate(metas):
+            agent_ids = list(meta["agent_ids"])
+            slots = np.flatnonzero(mask[i])
+            if len(agent_ids) != len(slots):
+                raise ValueError(f"scenario {meta['scenario_id']}: {len(agent_ids)} agent ids "
+                                 f"for {len(slots)} real agent slots")
+            ids[i, slots] = agent_ids
+            sids[i] = str(meta["scenario_id"])
+        keep = mask.copy()
+        if only == "scored":
+            keep &= cats >= TrackCategory.SCORED
+        elif only == "focal":
+            keep &= cats == TrackCategory.FOCAL
+        bi, ai = np.nonzero(keep)
+        return cls(sids[bi].astype(str), ids[bi, ai].astype(str), cats[bi, ai],
+                   trajs[bi, ai], p[bi, ai], provenance)
+
+    @classmethod
+    def concat(cls, stores: Sequence[PredictionStore]) -> PredictionStore:
+        """One store of several (e.g. the shards of a run): same dataset, split, K and T.
+
+        The result keeps the first store's provenance; when the others differ (other run,
+        checkpoint ...), their provenances are listed in ``extra["concat_of"]``.
+        """
+        if not stores:
+            raise ValueError("concat needs at least one store")
+        first = stores[0]
+        for s in stores[1:]:
+            if (s.provenance.dataset, s.provenance.split) != (first.provenance.dataset,
+                                                              first.provenance.split):
+                raise ValueError(
+                    f"cannot concat stores of {first.provenance.dataset}/"
+                    f"{first.provenance.split} and {s.provenance.dataset}/{s.provenance.split}")
+            if s.trajs.shape[1:] != first.trajs.shape[1:]:
+                raise ValueError(f"cannot concat stores with [K, T, 2] = {first.trajs.shape[1:]} "
+                                 f"and {s.trajs.shape[1:]}")
+        prov = first.provenance
+        others = [s.provenance.to_dict() for s in stores]
+        if not all(_same_run(s.provenance, prov) for s in stores[1:]):
+            prov = Provenance(**{**prov.to_dict(), "extra": {**prov.extra, "concat_of": others}})
+        return cls(
+            np.concatenate([s.scenario_ids for s in stores]),
+            np.concatenate([s.track_ids for s in stores]),
+            np.concatenate([s.categories for s in stores]),
+            np.concatenate([s.trajs for s in stores]),
+            np.concatenate([s.probs for s in stores]),
+            prov,
+        )
+
+    # --- disk ------------------------------------------------------------------------------
+
+    def to_arrow(self) -> pa.Table:
+        """The store as an Arrow table with the ``trajbench`` schema metadata."""
+        r, k, t, _ = self.trajs.shape
+        flat = pa.array(np.ascontiguousarray(self.trajs).reshape(-1), type=pa.float64())
+        pflat = pa.array(np.ascontiguousarray(self.probs).reshape(-1), type=pa.float64())
+        meta = {"format": FORMAT, "version": VERSION, "K": k, "T": t,
+                "provenance": self.provenance.to_dict()}
+        table = pa.table({
+            "scenario_id": pa.array(self.scenario_ids.tolist(), type=pa.string()),
+            "track_id": pa.array(self.track_ids.tolist(), type=pa.string()),
+            "category": pa.array(self.categories, type=pa.int8()),
+            "trajs": pa.FixedSizeListArray.from_arrays(flat, k * t * 2),
+            "probs": pa.FixedSizeListArray.from_arrays(pflat, k),
+        })
+        return table.replace_schema_metadata({METADATA_KEY: json.dumps(meta).encode()})
+
+    def write(self, path: str | Path) -> Path:
+        """Write atomically to `path` (``.parquet``); returns the path."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = temp_path(path)
+        try:
+            pq.write_table(self.to_arrow(), tmp, compression="zstd")
+            durable_replace(tmp, path)
+        finally:
+            tmp.unlink(missing_ok=True)
+        return path
+
+    @classmethod
+    def read(cls, path: str | Path) -> PredictionStore:
+        """Read a store written by `write`; `StoreError` (naming `path`) for anything else."""
+        path = Path(path)
+        try:
+            table = pq.read_table(path)
+        except (pa.ArrowException, OSError) as exc:
+            if isinstance(exc, FileNotFoundError):
+                raise
+            raise StoreError(f"{path}: not a readable Parquet file ({exc})") from exc
+        raw = (table.schema.metadata or {}).get(METADATA_KEY)
+        if raw is None:
+            raise StoreError(f"{path}: not a trajbench prediction store (no 'trajbench' schema "
+                             f"metadata)")
+        try:
+            meta = json.loads(raw)
+        except json.JSONDecodeError as exc:
+            raise StoreError(f"{path}: corrupt 'trajbench' schema metadata ({exc})") from exc
+        if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+            raise StoreError(f"{path}: not a trajbench prediction store (format "
+                             f"{meta.get('format') if isinstance(meta, dict) else meta!r})")
+        if meta.get("version") != VERSION:
+            raise StoreError(f"{path}: prediction-store format version {meta.get('version')!r}; "
+                             f"this trajbench reads version {VERSION}")
+        try:
+            return cls._from_table(table, meta)
+        except (KeyError, ValueError, TypeError, pa.ArrowException) as exc:
+            raise StoreError(f"{path}: corrupt prediction store ({exc})") from exc
+
+    @classmethod
+    def _from_table(cls, table: pa.Table, meta: Mapping[str, Any]) -> PredictionStore:
+        k, t = int(meta["K"]), int(meta["T"])
+        r = table.num_rows
+        trajs = _fixed_list_values(table.column("trajs"), k * t * 2).reshape(r, k, t, 2)
+        probs = _fixed_list_values(table.column("probs"), k).reshape(r, k)
+        return cls(
+            _string_values(table.column("scenario_id")),
+            _string_values(table.column("track_id")),
+            table.column("category").to_numpy().astype(np.int8, copy=False),
+            trajs,
+            probs,
+            Provenance.from_dict(meta["provenance"]),
+        )
+
+
+def _fixed_list_values(column: pa.ChunkedArray, width: int) -> np.ndarray:
+    """The float64 values of a fixed-size list column as one flat array (no per-row loop)."""
+    arr = column.combine_chunks() if column.num_chunks != 1 else column.chunk(0)
+    if not pa.types.is_fixed_size_list(arr.type) or arr.type.list_size != width:
+        raise ValueError(f"column {arr.type} is not a fixed-size list of {width}")
+    if arr.null_count or arr.flatten().null_count:
+        raise ValueError("null values in a list column")
+    values = arr.flatten()
+    if not pa.types.is_float64(values.type):
+        raise ValueError(f"list values are {values.type}, expected double")
+    return values.to_numpy(zero_copy_only=True)
+
+
+def _string_values(column: pa.ChunkedArray) -> np.ndarray:
+    if column.null_count:
+        raise ValueError(f"null ids in column {column.type}")
+    return column.to_numpy().astype(str)
+
+
+def _same_run(a: Provenance, b: Provenance) -> bool:
+    """Same predictor, run, checkpoint and config (creation time and extras may differ)."""
+    return (a.predictor, a.run_id, a.checkpoint, a.config_hash) == (
+        b.predictor, b.run_id, b.checkpoint, b.config_hash)
+
+
+def scenario_slots(scenario_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(unique ids [S], scenario index [N], slot [N])`` of rows grouped by scenario."""
+    uniq, first, inverse = np.unique(scenario_ids, return_index=True, return_inverse=True)
+    return uniq, inverse, np.arange(len(scenario_ids)) - first[inverse]
+
+
+__all__ = [
+    "FORMAT",
+    "VERSION",
+    "PaddedScenes",
+    "PredictionStore",
+    "Provenance",
+    "StoreError",
+    "TrackRows",
+    "canonical_order",
+    "match_pairs",
+    "match_rows",
+    "pair_codes",
+    "row_keys",
+    "scenario_slots",
+]

@@ -1,0 +1,213 @@
+"""Result tables: our numbers beside the published ones, as Markdown (tabulate) and JSON.
+
+A `TableResult` holds one `RowResult` per spec row: per metric the mean and standard deviation
+over seeds (population std, 0 for one seed), the number of seeds, the published value and the
+difference ``ours - paper``. The Markdown file starts with a header saying what was run (dataset,
+scale, seeds, epochs, hardware, git revision, date) and, unless the scale is the paper's
+protocol on the paper's dataset, plainly that the numbers are not comparable with the paper.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import platform
+import subprocess
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from tabulate import tabulate
+
+from trajbench.io import atomic_write_text
+
+#: how metric names appear in table headers
+METRIC_LABELS = {
+    "brier_min_fde_k6": "brier-minFDE6",
+    "min_ade_k6": "minADE6",
+    "min_fde_k6": "minFDE6",
+    "miss_k6": "MR6",
+    "min_ade_k1": "minADE1",
+    "min_fde_k1": "minFDE1",
+    "dac_k6": "DAC",
+    "parameters": "params",
+    "latency_b1_ms": "latency b1 (ms)",
+}
+
+
+def metric_label(name: str) -> str:
+    if name.startswith("min_fde_k6_top") and name.endswith("pct"):
+        return f"minFDE6 top {name[len('min_fde_k6_top'):-3]}%"
+    return METRIC_LABELS.get(name, name)
+
+
+@dataclass
+class RowResult:
+    """One row: ``values {metric: [per-seed values]}`` and the published numbers."""
+
+    label: str
+    predictor: str
+    values: dict[str, list[float]] = field(default_factory=dict)
+    published: dict[str, float] = field(default_factory=dict)
+    published_source: str | None = None
+    status: str = "done"  # "done" | "pending" | "failed: <reason>"
+    #: trained rows: validation minFDE6 after the first and the last epoch (mean over seeds)
+    learning: tuple[float, float] | None = None
+
+    def mean(self, metric: str) -> float | None:
+        v = self.values.get(metric)
+        return None if not v else float(sum(v) / len(v))
+
+    def std(self, metric: str) -> float | None:
+        v = self.values.get(metric)
+        if not v:
+            return None
+        m = sum(v) / len(v)
+        return float(math.sqrt(sum((x - m) ** 2 for x in v) / len(v)))
+
+
+@dataclass
+class TableResult:
+    """A finished (or partly finished) table."""
+
+    table: str
+    title: str
+    metrics: list[str]
+    rows: list[RowResult]
+    header: dict[str, Any]
+    #: extra Markdown sections (e.g. breakdowns) and their data, appended to both files
+    sections: list[str] = field(default_factory=list)
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        out = {"table": self.table, "title": self.title, "metrics": self.metrics,
+               "header": self.header, "rows": [], **self.extra}
+        for r in self.rows:
+            row = asdict(r)
+            row["mean"] = {m: r.mean(m) for m in self.metrics}
+            row["std"] = {m: r.std(m) for m in self.metrics}
+            row["difference"] = {
+                m: r.mean(m) - r.published[m]
+                for m in self.metrics
+                if r.mean(m) is not None and m in r.published
+            }
+            out["rows"].append(row)
+        return out
+
+
+def _fmt(value: float | None, metric: str) -> str:
+    if value is None:
+        return "-"
+    if metric == "parameters":
+        return f"{value:,.0f}"
+    if metric.startswith("latency"):
+        return f"{value:.1f}"
+    return f"{value:.3f}"
+
+
+def _with_paper(result: TableResult) -> set[str]:
+    """Metrics for which at least one row has a published value (they get paper/Δ columns)."""
+    return {m for m in result.metrics if any(m in r.published for r in result.rows)}
+
+
+def markdown_rows(result: TableResult) -> list[list[str]]:
+    """One list of cells per row: label, then ours (± std) and, for metrics with published
+    numbers, the paper's value and the difference; then the learning curve and the status."""
+    lines = []
+    with_paper = _with_paper(result)
+    for r in result.rows:
+        cells = [r.label]
+        for m in result.metrics:
+            mean, std = r.mean(m), r.std(m)
+            ours = _fmt(mean, m)
+            if mean is not None and len(r.values.get(m, [])) > 1:
+                ours += f" ± {_fmt(std, m)}"
+            paper = r.published.get(m)
+            diff = None if mean is None or paper is None else mean - paper
+            sign = "" if diff is None or diff < 0 else "+"
+            cells.append(ours)
+            if m in with_paper:
+                cells += [_fmt(paper, m), "-" if diff is None else sign + _fmt(diff, m)]
+        cells.append("-" if r.learning is None else f"{r.learning[0]:.2f} → {r.learning[1]:.2f}")
+        cells.append(r.status)
+        lines.append(cells)
+    return lines
+
+
+def to_markdown(result: TableResult) -> str:
+    """The results file: title, header, warning, table (tabulate, GitHub flavour), sources."""
+    h = result.header
+    headers = ["row"]
+    with_paper = _with_paper(result)
+    for m in result.metrics:
+        label = metric_label(m)
+        headers += [f"{label} ours", f"{label} paper", "Δ"] if m in with_paper else [label]
+    headers += ["val minFDE6 first → last epoch", "status"]
+    lines = [f"# {result.title}", ""]
+    if not h.get("comparable_with_paper"):
+        lines += [
+            f"> **Not comparable with the paper.** This is a `{h['scale']}` run on "
+            f"`{h['dataset']}` ({h.get('data_note', '')}); the paper's numbers are AV1 results "
+            "of the full 50-epoch protocol. Use it to check that the pipeline runs and learns.",
+            "",
+        ]
+    lines += [f"- **{k}**: {v}" for k, v in h.items() if k not in ("comparable_with_paper",)]
+    floor = floor_summary(result)
+    if floor:
+        lines += ["", floor]
+    lines += ["", tabulate(markdown_rows(result), headers=headers, tablefmt="github",
+                           disable_numparse=True), ""]
+    sources = sorted({(r.label, r.published_source) for r in result.rows if r.published_source})
+    if sources:
+        lines += ["Published numbers:", ""] + [f"- {label}: {src}" for label, src in sources]
+        lines.append("")
+    lines.append("Ours: mean ± population std over seeds; Δ = ours − paper.")
+    for section in result.sections:
+        lines += ["", section]
+    return "\n".join(lines) + "\n"
+
+
+def floor_summary(result: TableResult, metric: str = "min_fde_k6") -> str | None:
+    """How many learned rows beat the constant-velocity floor on `metric` (if both are there)."""
+    floor = next((r for r in result.rows if r.predictor == "constant_velocity"), None)
+    if floor is None or floor.mean(metric) is None:
+        return None
+    learned = [r for r in result.rows if r is not floor and r.mean(metric) is not None]
+    if not learned:
+        return None
+    better = [r.label for r in learned if r.mean(metric) < floor.mean(metric)]
+    text = (f"**Learned rows beating the constant-velocity floor on {metric_label(metric)} "
+            f"({floor.mean(metric):.3f}): {len(better)} of {len(learned)}**")
+    return text + (f" ({', '.join(better)})." if better else ".")
+
+
+def write_table(result: TableResult, out_dir: Path, stem: str) -> tuple[Path, Path]:
+    """Write ``<stem>.md`` and ``<stem>.json`` atomically; returns both paths."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    md, js = out_dir / f"{stem}.md", out_dir / f"{stem}.json"
+    atomic_write_text(md, to_markdown(result))
+    atomic_write_text(js, json.dumps(result.to_json(), indent=1))
+    return md, js
+
+
+def git_revision(folder: Path) -> str:
+    """``<short sha>`` (``+dirty`` with local changes) of the checkout holding `folder`."""
+    try:
+        sha = subprocess.run(["git", "-C", str(folder), "rev-parse", "--short", "HEAD"],
+                             capture_output=True, text=True, timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(folder), "status", "--porcelain",
+                                "--untracked-files=no"], capture_output=True, text=True,
+                               timeout=10).stdout.strip()
+        return sha + ("+dirty" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown (not a git checkout)"
+
+
+def hardware() -> str:
+    """CPU/GPU and thread count, in words."""
+    cpu = platform.processor() or platform.machine()
+    text = f"{cpu}, {torch.get_num_threads()} torch threads"
+    if torch.cuda.is_available():
+        text += f", {torch.cuda.device_count()} x {torch.cuda.get_device_name(0)}"
+    return text

@@ -1,0 +1,64 @@
+"""Atomic file writes and the one content digest every identity in trajbench uses.
+
+Writers put a file under a temporary name in the same folder (``.NAME.tmp-PID``), fsync it and
+rename it over the target, so a kill at any moment leaves the old file or the new one, never
+half of either. `stable_digest` is the hash behind run ids, job keys, cache versions and
+ensemble names: SHA-256 of canonical JSON (sorted keys, no whitespace), cut to ``length`` hex
+digits.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+
+def stable_digest(payload: Any, length: int = 16) -> str:
+    """``length`` hex digits of the SHA-256 of `payload` as canonical JSON.
+
+    Canonical: sorted keys, ``(",", ":")`` separators, NaN refused; values JSON cannot hold are
+    written with ``str`` (paths). The same payload gives the same digest in every process and on
+    every platform.
+    """
+    text = json.dumps(payload, sort_keys=True, separators=(",", ":"), allow_nan=False,
+                      default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:length]
+
+
+def temp_path(path: Path) -> Path:
+    """The temporary name a writer in this process uses for `path` (``.NAME.tmp-PID``)."""
+    return path.with_name(f".{path.name}.tmp-{os.getpid()}")
+
+
+def durable_replace(tmp: Path, path: Path) -> None:
+    """fsync `tmp`, rename it to `path`, fsync the folder: a crash leaves old or new, never half."""
+    with open(tmp, "rb") as f:
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def remove_stale_temp_files(folder: Path) -> None:
+    """Delete temp files left by writers that are no longer running."""
+    for tmp in Path(folder).glob(".*.tmp-*"):
+        try:
+            pid = int(tmp.name.rsplit("-", 1)[1])
+            os.kill(pid, 0)  # raises if no such process
+        except (ValueError, ProcessLookupError):
+            tmp.unlink(missing_ok=True)
+        except PermissionError:  # alive, owned by someone else
+            pass
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """Write `text` to `path` atomically (module docstring)."""
+    tmp = temp_path(Path(path))
+    tmp.write_text(text)
+    durable_replace(tmp, Path(path))
