@@ -2,7 +2,7 @@
 
 Usage: ``python benchmarks/dgfnet_speed.py --json OUT.json [--threads 2] [--repeats 5]``.
 
-Inputs are random but well-formed padded batches (`trajbench.predictors.dgfnet.synthetic`) of
+Inputs are random but well-formed padded batches (``tests/support/dgfnet_synthetic.py``) of
 fixed scene sizes (actors x lane segments): 16 scenes for the batch-16 numbers and one 15x123
 scene for batch 1. A training step is forward, loss, backward and an Adam step. Times are the
 median of ``--repeats`` runs after one warm-up run (5x as many for the short batch-1 forward).
@@ -27,13 +27,17 @@ import resource
 import statistics
 import sys
 import time
+from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 
 from trajbench.predictors.dgfnet import DGFNet, DGFNetConfig
 from trajbench.predictors.dgfnet.fusion import FusionNet
-from trajbench.predictors.dgfnet.synthetic import random_batch
+
+# the batch maker is a test helper (tests/support, also on pytest's pythonpath)
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "support"))
+from dgfnet_synthetic import random_batch  # noqa: E402
 
 SIZES_B16 = [
     (5, 134),

@@ -93,6 +93,14 @@ class Av1Adapter(DatasetAdapter):
             "contains *.csv files"
         )
 
+    def handles(self, path: Path) -> bool:
+        """An AV1 sequence file: ``<seq_id>.csv``."""
+        return Path(path).suffix == ".csv"
+
+    def scenario_id(self, path: Path, split: str | None = None) -> str:
+        """The sequence id: the stem of ``.../data/<seq_id>.csv``."""
+        return Path(path).stem
+
     def load(self, path: Path, split: str) -> Scene:
         """Load one sequence CSV; raise `SceneError` naming `path` when it is unusable.
 
@@ -113,7 +121,7 @@ class Av1Adapter(DatasetAdapter):
         meta = SceneMetadata(
             dataset=self.name,
             split=split,
-            scenario_id=path.stem,
+            scenario_id=self.scenario_id(path),
             city=city,
             observed_steps=observed,
             future_steps=future,

@@ -68,9 +68,22 @@ class Av2Adapter(DatasetAdapter):
             raise FileNotFoundError(f"{folder}: no */scenario_*.parquet files (Argoverse 2 layout)")
         return files
 
+    def handles(self, path: Path) -> bool:
+        """An AV2 scenario file: ``scenario_<id>.parquet``."""
+        path = Path(path)
+        return path.suffix == ".parquet" and path.name.startswith("scenario_")
+
+    def scenario_id(self, path: Path, split: str | None = None) -> str:
+        """``<id>`` of ``.../<id>/scenario_<id>.parquet``, as the layout names every file.
+
+        `load` takes the id from the file's ``scenario_id`` column; the two differ only for a
+        misnamed file (callers that look a scenario up compare them).
+        """
+        return Path(path).stem.removeprefix("scenario_")
+
     def load(self, path: Path, split: str) -> Scene:
         path = Path(path)
-        scenario_id = path.stem.removeprefix("scenario_")
+        scenario_id = self.scenario_id(path)
         map_path = path.with_name(f"log_map_archive_{scenario_id}.json")
         if not path.is_file():
             raise SceneError(path, "scenario parquet file does not exist")

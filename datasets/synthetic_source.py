@@ -71,6 +71,18 @@ class SyntheticAdapter(DatasetAdapter):
     def data_format(self, root: Path, split: str) -> str:
         return self._delegate(Path(root), split).name
 
+    def scenario_id(self, path: Path, split: str | None = None) -> str:
+        """The id the delegate gives the file: ``<id>`` of ``scenario_<id>.parquet`` (AV2
+        format), the stem of ``<seq_id>.csv`` (AV1 format)."""
+        path = Path(path)
+        if path.suffix == ".parquet":
+            from trajbench.datasets.argoverse2 import Av2Adapter
+
+            return Av2Adapter().scenario_id(path)
+        from trajbench.datasets.argoverse1 import Av1Adapter
+
+        return Av1Adapter().scenario_id(path)
+
     def load(self, path: Path, split: str) -> Scene:
         path = Path(path)
         root = path.parents[2] if path.suffix == ".parquet" or path.parent.name == "data" \

@@ -38,6 +38,10 @@ class ConstantVelocity(Predictor):
 
     config_class = ConstantVelocityConfig
     consumes = ("agents/past", "agents/past_mask")
+    #: non-persistent buffers ``[K]``: mode prior (normalised), speed factors, yaw rates (rad/s)
+    prior: torch.Tensor
+    speed: torch.Tensor
+    yaw: torch.Tensor
 
     def __init__(self, config: ConstantVelocityConfig = ConstantVelocityConfig()) -> None:
         super().__init__()

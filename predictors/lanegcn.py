@@ -1,10 +1,10 @@
 """LaneGCN (Liang et al., ECCV 2020) on padded trajbench batches (AV1 layout).
 
-Data flow: ActorNet (the 1-D CNN pyramid shared with DGFNet) on each actor's history; MapNet
-(node MLPs + 4 LaneConv blocks) on the lane nodes; A2M (actors → nodes), M2M (4 more LaneConv
-blocks), M2A (nodes → actors), A2A (actors ↔ actors), each interaction a stack of two
-distance-limited pair blocks (`PairAttention`); PredNet: 6 per-mode residual-MLP regressors plus
-a classifier that sees each mode's endpoint.
+Data flow: ActorNet (`trajbench.predictors.modules.ActorEncoder`, shared with DGFNet) on each
+actor's history; MapNet (node MLPs + 4 LaneConv blocks) on the lane nodes; A2M (actors → nodes),
+M2M (4 more LaneConv blocks), M2A (nodes → actors), A2A (actors ↔ actors), each interaction a
+stack of two distance-limited pair blocks (`PairAttention`); PredNet: 6 per-mode residual-MLP
+regressors plus a classifier that sees each mode's endpoint.
 
 Frames. Like the original, the model works in the scene frame: node centres/vectors are moved
 from the lane-local frame into the scene frame (``p = local @ R(u).T + a``), the actor input is
@@ -20,8 +20,8 @@ every aggregation is one ``index_add_`` and no padded slot can reach a real outp
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
+from typing import cast
 
 import torch
 import torch.nn.functional as F
@@ -35,11 +35,16 @@ from trajbench.losses import (
     smooth_l1_regression,
     winner_take_all,
 )
+from trajbench.predictors.modules import ActorEncoder, group_norm
 from trajbench.registry import PREDICTORS
 
-from .dgfnet.encoders import ActorEncoder
-
 RELATIONS_LR = ("left", "right")
+
+#: lane-graph edges of all relations: (destination node rows ``[E]``, source rows ``[E]`` into the
+#: ``[N * (1 + R)]`` table of per-relation projections, see `LaneConvBlock.weights`)
+Graph = tuple[torch.Tensor, torch.Tensor]
+#: interaction pairs: (query rows ``[P]``, context rows ``[P]``, scene-frame ``p_q - p_c [P, 2]``)
+Pairs = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
 
 
 @dataclass(frozen=True)
@@ -73,13 +78,9 @@ class LaneGCNConfig:
     margin: float = 0.2
 
 
-def _gn(c: int, ng: int) -> nn.GroupNorm:
-    return nn.GroupNorm(math.gcd(ng, c), c)
-
-
 def _lin_gn(c_in: int, c_out: int, ng: int, act: bool = True) -> nn.Sequential:
     """Bias-free linear → GroupNorm (→ ReLU): LaneGCN's normalised linear unit."""
-    layers: list[nn.Module] = [nn.Linear(c_in, c_out, bias=False), _gn(c_out, ng)]
+    layers: list[nn.Module] = [nn.Linear(c_in, c_out, bias=False), group_norm(c_out, ng)]
     if act:
         layers.append(nn.ReLU())
     return nn.Sequential(*layers)
@@ -97,8 +98,8 @@ class LinearRes(nn.Module):
         super().__init__()
         self.linear1 = nn.Linear(n, n, bias=False)
         self.linear2 = nn.Linear(n, n, bias=False)
-        self.norm1 = _gn(n, ng)
-        self.norm2 = _gn(n, ng)
+        self.norm1 = group_norm(n, ng)
+        self.norm2 = group_norm(n, ng)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         out = F.relu(self.norm1(self.linear1(x)))
@@ -119,7 +120,7 @@ class LaneConvBlock(nn.Module):
         self.suc = nn.ModuleList(nn.Linear(n, n, bias=False) for _ in range(num_scales))
         self.left = nn.Linear(n, n, bias=False)
         self.right = nn.Linear(n, n, bias=False)
-        self.norm = _gn(n, ng)
+        self.norm = group_norm(n, ng)
         self.ctr2 = _lin_gn(n, n, ng, act=False)
 
     def weights(self) -> torch.Tensor:
@@ -142,7 +143,7 @@ class LaneConvStack(nn.Module):
         super().__init__()
         self.blocks = nn.ModuleList(LaneConvBlock(n, num_scales, ng) for _ in range(n_blocks))
 
-    def forward(self, x: torch.Tensor, graph: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, graph: Graph) -> torch.Tensor:
         for block in self.blocks:
             x = block(x, *graph)
         return x
@@ -157,7 +158,7 @@ class MapNet(nn.Module):
         self.seg = nn.Sequential(nn.Linear(2, n), nn.ReLU(), _lin_gn(n, n, ng, act=False))
         self.fuse = LaneConvStack(n, num_scales, n_blocks, ng)
 
-    def forward(self, ctrs: torch.Tensor, vecs: torch.Tensor, graph) -> torch.Tensor:
+    def forward(self, ctrs: torch.Tensor, vecs: torch.Tensor, graph: Graph) -> torch.Tensor:
         return self.fuse(F.relu(self.input(ctrs) + self.seg(vecs)), graph)
 
 
@@ -177,15 +178,15 @@ class PairAttention(nn.Module):
         self.query = _lin_gn(n_q, n_ctx, ng)
         self.ctx = nn.Sequential(_lin_gn(3 * n_ctx, n_q, ng), nn.Linear(n_q, n_q, bias=False))
         self.agt = nn.Linear(n_q, n_q, bias=False)
-        self.norm = _gn(n_q, ng)
+        self.norm = group_norm(n_q, ng)
         self.linear = _lin_gn(n_q, n_q, ng, act=False)
 
-    def forward(self, x: torch.Tensor, ctx: torch.Tensor, pairs) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, ctx: torch.Tensor, pairs: Pairs) -> torch.Tensor:
         qi, ci, rel = pairs
         out = self.agt(x)
         if qi.numel():
-            first, norm, relu = self.ctx[0]
-            w_d, w_q, w_c = first.weight.split(self.n_ctx, dim=1)
+            first, norm, relu = cast(nn.Sequential, self.ctx[0])  # `_lin_gn`: Linear, GN, ReLU
+            w_d, w_q, w_c = cast(nn.Linear, first).weight.split(self.n_ctx, dim=1)
             h = (
                 F.linear(self.dist(rel), w_d)
                 + F.linear(self.query(x), w_q)[qi]
@@ -203,7 +204,9 @@ class A2M(nn.Module):
         self.meta = _lin_gn(n_map + n_meta, n_map, ng)
         self.att = nn.ModuleList(PairAttention(n_map, n_actor, ng) for _ in range(n_layers))
 
-    def forward(self, nodes, meta, actors, pairs) -> torch.Tensor:
+    def forward(
+        self, nodes: torch.Tensor, meta: torch.Tensor, actors: torch.Tensor, pairs: Pairs
+    ) -> torch.Tensor:
         x = self.meta(torch.cat([nodes, meta], dim=-1))
         for att in self.att:
             x = att(x, actors, pairs)
@@ -218,7 +221,7 @@ class AttStack(nn.Module):
         self.self_context = self_context
         self.att = nn.ModuleList(PairAttention(n_q, n_ctx, ng) for _ in range(n_layers))
 
-    def forward(self, x, ctx, pairs) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, ctx: torch.Tensor | None, pairs: Pairs) -> torch.Tensor:
         for att in self.att:
             x = att(x, x if self.self_context else ctx, pairs)
         return x
@@ -246,7 +249,9 @@ class PredNet(nn.Module):
         return reg, self.cls(feats).view(len(x), k)
 
 
-def _rotate(xy: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor, inverse: bool = False):
+def _rotate(
+    xy: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor, inverse: bool = False
+) -> torch.Tensor:
     """``xy @ R(θ).T`` (local → scene orientation), or ``xy @ R(θ)`` when `inverse`."""
     if inverse:
         sin = -sin
@@ -265,8 +270,20 @@ def _remap(mask: torch.Tensor) -> torch.Tensor:
     return torch.where(flat, torch.cumsum(flat.long(), 0) - 1, -1)
 
 
-def _pairs(q_pos, q_mask, c_pos, c_mask, radius: float, q_map, c_map):
-    """``(query rows, context rows, p_q - p_c)`` of same-sample pairs within `radius`."""
+def _pairs(
+    q_pos: torch.Tensor,
+    q_mask: torch.Tensor,
+    c_pos: torch.Tensor,
+    c_mask: torch.Tensor,
+    radius: float,
+    q_map: torch.Tensor,
+    c_map: torch.Tensor,
+) -> Pairs:
+    """``(query rows, context rows, p_q - p_c)`` of same-sample pairs within `radius`.
+
+    ``q_pos [B, Q, 2]`` / ``c_pos [B, C, 2]`` scene-frame positions with masks ``[B, Q]`` /
+    ``[B, C]``; ``q_map`` / ``c_map`` map flat padded slots to compacted rows (`_remap`).
+    """
     d = torch.cdist(q_pos, c_pos, compute_mode="donot_use_mm_for_euclid_dist")
     ok = (d <= radius) & q_mask[:, :, None] & c_mask[:, None, :]
     b, i, j = ok.nonzero(as_tuple=True)
@@ -322,7 +339,7 @@ class LaneGCN(Predictor):
         disp = torch.cat([torch.zeros_like(pos[:, :1]), (pos[:, 1:] - pos[:, :-1]) * both], 1)
         return torch.cat([disp.transpose(1, 2), run[:, None]], dim=1)
 
-    def _graph(self, batch: TensorDict, nodes_per_sample: int, node_map: torch.Tensor):
+    def _graph(self, batch: TensorDict, nodes_per_sample: int, node_map: torch.Tensor) -> Graph:
         """Edges of all relations as (destination rows, rows into the ``[N * (1 + R)]`` table)."""
         dst, src = [], []
         for r, rel in enumerate(self.relations, start=1):
@@ -386,7 +403,13 @@ class LaneGCN(Predictor):
         return lanegcn_loss(forecast.extras["scores"][mask], traj, gt, valid, self.config)
 
 
-def lanegcn_loss(scores, trajs, gt, valid, config: LaneGCNConfig) -> dict[str, torch.Tensor]:
+def lanegcn_loss(
+    scores: torch.Tensor,
+    trajs: torch.Tensor,
+    gt: torch.Tensor,
+    valid: torch.Tensor,
+    config: LaneGCNConfig,
+) -> dict[str, torch.Tensor]:
     """Max-margin on raw scores ``[N, K]`` + smooth-L1 of ``[N, K, T, 2]`` vs ``gt [N, T, 2]``."""
     last, usable = last_valid_step(valid)
     scores, trajs, gt, valid, last = (x[usable] for x in (scores, trajs, gt, valid, last))

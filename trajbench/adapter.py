@@ -1,4 +1,5 @@
-"""The contract every dataset adapter fulfils: list a split's scenario files, load one as a `Scene`.
+"""The contract every dataset adapter fulfils: list a split's scenario files, load one as a `Scene`,
+and tell which scenario a file holds (`scenario_id`, `find`).
 
 Adapters live in ``datasets/`` (installed as ``trajbench.datasets``) and register a factory in
 ``trajbench.registry.DATASETS``. ``load`` raises `trajbench.scene.SceneError` naming the file for
@@ -12,7 +13,7 @@ import hashlib
 import inspect
 from pathlib import Path
 
-from trajbench.scene import Scene
+from trajbench.scene import Scene, SceneError
 
 
 class DatasetConfigError(Exception):
@@ -20,6 +21,14 @@ class DatasetConfigError(Exception):
 
     ``preprocess`` stops on it instead of skipping every scene it affects.
     """
+
+
+class ScenarioNotFoundError(KeyError):
+    """A scenario id missing from a dataset split (or a prediction store); the message names
+    both. Prints as its message, not as a quoted key."""
+
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else ""
 
 
 class DatasetAdapter(abc.ABC):
@@ -38,6 +47,43 @@ class DatasetAdapter(abc.ABC):
     @abc.abstractmethod
     def load(self, path: Path, split: str) -> Scene:
         """Load one scenario; raise `SceneError` naming `path` when it is unusable."""
+
+    def handles(self, path: Path) -> bool:
+        """Whether `path` looks like one of this adapter's scenario files (by its name alone;
+        ``trajbench inspect`` asks the registered adapters in turn). Default: no."""
+        return False
+
+    def scenario_id(self, path: Path, split: str | None = None) -> str:
+        """The scenario id the file `path` holds: ``load(path, split).meta.scenario_id``.
+
+        Adapters whose file names carry the id override this to read nothing. The default loads
+        the scene, so it needs `split` and raises `SceneError` for an unusable file.
+        """
+        if split is None:
+            raise TypeError(f"{type(self).__name__}.scenario_id loads the scene and needs the "
+                            f"split of {path}")
+        return self.load(Path(path), split).meta.scenario_id
+
+    def find(self, root: Path, split: str, scenario_id: str) -> Path:
+        """The file of `scenario_id` among ``scenario_files(root, split)``.
+
+        Raises `ScenarioNotFoundError` (a ``KeyError``) naming the dataset, ``root/split`` and
+        the id when no file holds it. Files the default `scenario_id` cannot read are skipped
+        (and counted in the message).
+        """
+        files = self.scenario_files(Path(root), split)
+        unreadable: list[str] = []
+        for path in files:
+            try:
+                if self.scenario_id(Path(path), split) == scenario_id:
+                    return Path(path)
+            except SceneError as exc:
+                unreadable.append(str(exc))
+        hint = f"; {len(unreadable)} unreadable, e.g. {unreadable[0]}" if unreadable else ""
+        name = self.name or type(self).__name__
+        raise ScenarioNotFoundError(
+            f"scenario {scenario_id!r} not found in dataset {name} at {Path(root) / split} "
+            f"({len(files)} scenario files{hint})")
 
     def data_format(self, root: Path, split: str) -> str:
         """The file format (and so the feature preset) of `root`/`split`: "av2" or "av1"."""

@@ -123,9 +123,12 @@ def dgfnet_loss(
         last[keep]
     if config.wta_head not in ("final", "first_stage"):
         raise ValueError(f"wta_head must be 'final' or 'first_stage', not {config.wta_head!r}")
-    if config.wta_head == "first_stage" and traj_first_stage is None:
+    if config.wta_head == "final":
+        chooser = traj_final
+    elif traj_first_stage is None:
         raise ValueError("wta_head='first_stage' needs traj_first_stage")
-    chooser = traj_final if config.wta_head == "final" else traj_first_stage[keep]
+    else:
+        chooser = traj_first_stage[keep]
     best, dist = winner_take_all(chooser, gt, last)
     reg = smooth_l1_regression(traj_final, best, gt, valid)
     cls = max_margin_classification(prob, dist, best, config.cls_th, config.cls_ignore,

@@ -126,3 +126,15 @@ class Registry:
 
 PREDICTORS = Registry("predictor", "trajbench.predictors", ("trajbench.predictors",))
 DATASETS = Registry("dataset", "trajbench.datasets", ("trajbench.datasets",))
+
+
+def build_adapter(name: str, options: dict[str, Any] | None = None) -> Any:
+    """The dataset adapter ``name`` built with adapter `options`: the one place every command
+    and job builds an adapter. An unknown dataset is a KeyError, a bad option a ValueError,
+    each naming the dataset."""
+    entry = DATASETS.get(name)
+    kwargs = dict(options or {})
+    try:
+        return entry.build(**kwargs) if entry.config is not None else entry.factory(**kwargs)
+    except TypeError as exc:
+        raise ValueError(f"dataset {name!r}: bad --option ({exc})") from None

@@ -57,13 +57,13 @@ def populate(
     """Draw and move every candidate of a scene; ``times [S]`` (s) include `warmup` leading
     steps that are simulated but not returned."""
     window = times[warmup:]
-    parts = [
+    drawn = [
         _road_users(rng, net, times, warmup, bikes),
         _pedestrians(rng, net, window),
         _parked(rng, net, len(window)),
         _static(rng, net, len(window)),
     ]
-    parts = [p for p in parts if p is not None]
+    parts = [p for p in drawn if p is not None]
     return Candidates(
         positions=np.concatenate([p.positions for p in parts]),
         tangent=np.concatenate([p.tangent for p in parts]),
@@ -216,14 +216,15 @@ def _pedestrians(
     n_ped = int(rng.integers(0, 15))
     types, pos, tan, present, dims = [], [], [], [], []
     t = len(window)
-    with_crossing = [c for c in net.corridors if c.crossing_s is not None]
+    # (corridor, arc length of its crossing) of the corridors that have one
+    with_crossing = [(c, c.crossing_s) for c in net.corridors if c.crossing_s is not None]
     for _ in range(n_ped):
         mode = str(rng.choice(["cross", "walk", "stand"], p=[0.45, 0.35, 0.2]))
         if mode == "cross" and with_crossing:
-            cor = with_crossing[int(rng.integers(len(with_crossing)))]
+            cor, crossing_s = with_crossing[int(rng.integers(len(with_crossing)))]
             side = int(rng.choice([-1, 1]))
             a, b = _sidewalk(cor, side, rng), _sidewalk(cor, -side, rng)
-            i_c = int(np.searchsorted(pl.arclength(pl.resample(cor.ref, 1.0)), cor.crossing_s))
+            i_c = int(np.searchsorted(pl.arclength(pl.resample(cor.ref, 1.0)), crossing_s))
             d1, d2 = int(rng.integers(5, 40)), int(rng.integers(5, 40))
             leg1 = a[np.arange(min(len(a) - 1, i_c + d1), i_c, -1)]
             if rng.random() < 0.5:

@@ -185,7 +185,10 @@ def _road(
     centre_mark = str(rng.choice(CENTRE_MARKS, p=CENTRE_MARK_P))
     bike_w = BIKE_WIDTH if bike else 0.0
     shoulder = 2.4 if parking else 0.6
-    fwd, bwd, bike_fwd, bike_bwd = [], [], [], []
+    fwd: list[list[int]] = []
+    bwd: list[list[int]] = []
+    bike_fwd: list[int] = []  # one bike lane per piece and side, when the road has them
+    bike_bwd: list[int] = []
     for a, b in zip(breaks[:-1], breaks[1:], strict=True):
         n_pts = max(2, int(np.ceil((b - a) / SAMPLE_SPACING)) + 1)
         s_sub = np.linspace(a, b, n_pts)
@@ -210,19 +213,17 @@ def _road(
                 net.lanes[bk].left_mark, net.lanes[bk].right_mark = "SOLID_WHITE", "NONE"
         fwd.append(f_ids)
         bwd.append(b_ids)
-        bike_fwd.append(bf)
-        bike_bwd.append(bb)
+        if bf is not None and bb is not None:
+            bike_fwd.append(bf)
+            bike_bwd.append(bb)
     # chain consecutive pieces: fwd along the reference, bwd against it
     for k in range(len(fwd) - 1):
-        for col_a, col_b in (
-            (fwd[k], fwd[k + 1]),
-            (bwd[k + 1], bwd[k]),
-            ([bike_fwd[k]], [bike_fwd[k + 1]]),
-            ([bike_bwd[k + 1]], [bike_bwd[k]]),
-        ):
+        columns = [(fwd[k], fwd[k + 1]), (bwd[k + 1], bwd[k])]
+        if bike:
+            columns += [([bike_fwd[k]], [bike_fwd[k + 1]]), ([bike_bwd[k + 1]], [bike_bwd[k]])]
+        for col_a, col_b in columns:
             for x, y in zip(col_a, col_b, strict=True):
-                if x is not None:
-                    _link(net, x, y)
+                _link(net, x, y)
     right_edge = n_fwd * w + bike_w + shoulder
     left_edge = n_bwd * w + bike_w + shoulder
     # the drivable area runs 2 m past the map-edge ends, so that lane ends lie inside it
@@ -320,9 +321,11 @@ def _connect(
                 _connector(net, ids, lane_id, out[j], kind, control, "VEHICLE")
         if ra.bike_bwd is not None:
             for kind in ("NONE", "RIGHT"):
-                if kind in moves and roads[moves[kind]].bike_fwd is not None:
-                    target = roads[moves[kind]].bike_fwd[0]
-                    _connector(net, ids, ra.bike_bwd[0], target, kind, control, "BIKE")
+                if kind not in moves:
+                    continue
+                target = roads[moves[kind]].bike_fwd
+                if target is not None:
+                    _connector(net, ids, ra.bike_bwd[0], target[0], kind, control, "BIKE")
 
 
 def _connector(

@@ -86,7 +86,7 @@ class SynthScene:
         """The first `num_steps` steps; tracks without a valid step there are dropped."""
         keep = self.valid[:, :num_steps].any(axis=1)
         idx = np.flatnonzero(keep)
-        remap = -np.ones(len(keep), dtype=np.int64)
+        remap = -np.ones(len(self.valid), dtype=np.int64)
         remap[idx] = np.arange(len(idx))
         return replace(
             self,
@@ -198,7 +198,7 @@ def _collision_free(rng: np.random.Generator, c: Candidates) -> np.ndarray:
         d = np.hypot(*(pos[a + 1 :] - pos[a][None]).transpose(2, 0, 1))
         close = (d < reach[a, a + 1 :, None]) & pres[a][None] & pres[a + 1 :]
         for j in np.flatnonzero(close.any(axis=1)):
-            b = a + 1 + j
+            b = a + 1 + int(j)
             ts = np.flatnonzero(close[j])
             ca, ra = _circles(c, a, ts)
             cb, rb = _circles(c, b, ts)
@@ -206,7 +206,7 @@ def _collision_free(rng: np.random.Generator, c: Candidates) -> np.ndarray:
             if (dist < ra + rb - 0.1).any():
                 collide[a, b] = collide[b, a] = True
     rank = {"road": 0, "parked": 1, "ped": 2, "static": 3}
-    order = np.lexsort((rng.random(m), [rank[k] for k in c.kinds]))
+    order = np.lexsort((rng.random(m), np.array([rank[k] for k in c.kinds], dtype=np.int64)))
     keep = np.zeros(m, dtype=bool)
     for i in order:
         if not (collide[i] & keep).any():

@@ -27,9 +27,8 @@ class ResMLP(nn.Module):
         return self.layer2(torch.cat([h, x], dim=-1))
 
 
-class TrajectoryDecoder(nn.Module):
-    """``[B, A, h]`` → endpoints-refined trajectories ``[B, A, K, T, 2]`` (and the per-mode
-    decoder input ``[B, A, K, h + 2]`` for a classifier)."""
+class _EndpointDecoder(nn.Module):
+    """The decoder body shared by `TrajectoryDecoder` and `FinalDecoder` (`decode`)."""
 
     def __init__(self, h: int, num_modes: int = 6, t_fut: int = 30) -> None:
         super().__init__()
@@ -40,6 +39,8 @@ class TrajectoryDecoder(nn.Module):
         self.endpoint_refiner = ResMLP(h + 2, 2)
 
     def decode(self, feat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``feat [B, A, h]`` → trajectories ``[B, A, K, T, 2]`` and the per-mode decoder input
+        ``[B, A, K, h + 2]`` (feature and stop-gradient refined endpoint)."""
         b, a, h = feat.shape
         k = self.num_modes
         endpoint = self.endpoint_predictor(feat).view(b, a, k, 2)
@@ -50,12 +51,17 @@ class TrajectoryDecoder(nn.Module):
         body = self.get_trajectory(mode_input).view(b, a, k, self.t_fut - 1, 2)
         return torch.cat([body, endpoint[:, :, :, None, :]], dim=3), mode_input
 
+
+class TrajectoryDecoder(_EndpointDecoder):
+    """``[B, A, h]`` → endpoint-refined trajectories ``[B, A, K, T, 2]`` (first stage)."""
+
     def forward(self, feat: torch.Tensor) -> torch.Tensor:
         return self.decode(feat)[0]
 
 
-class FinalDecoder(TrajectoryDecoder):
-    """`TrajectoryDecoder` plus the mode classifier (softmax over modes)."""
+class FinalDecoder(_EndpointDecoder):
+    """The decoder body plus the mode classifier: ``[B, A, h]`` → trajectories
+    ``[B, A, K, T, 2]`` and mode probabilities ``[B, A, K]`` (softmax over modes)."""
 
     def __init__(self, h: int, num_modes: int = 6, t_fut: int = 30) -> None:
         super().__init__(h, num_modes, t_fut)
@@ -70,7 +76,7 @@ class FinalDecoder(TrajectoryDecoder):
             nn.Linear(c, 1),
         )
 
-    def forward(self, feat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:  # type: ignore[override]
+    def forward(self, feat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         trajs, mode_input = self.decode(feat)
         probs = torch.softmax(self.cls(mode_input).squeeze(-1), dim=-1)
         return trajs, probs

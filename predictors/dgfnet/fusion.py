@@ -27,6 +27,8 @@ is never applied (a per-query constant cannot change a softmax over keys), which
 
 from __future__ import annotations
 
+from typing import cast
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -148,7 +150,7 @@ class FusionLayer(nn.Module):
         """``x [S, m, d]`` tokens; ``edges`` one ``[S, c, m, d]`` tensor per query tile (entry
         ``[s, query, key]``); ``key_bias [S, 1, 1, m]``. Returns the new tokens and edges."""
         d = x.shape[-1]
-        lin = self.proj_memory[0]
+        lin = cast(nn.Linear, self.proj_memory[0])  # Linear(3d → d) of `_linear_norm_relu`
         w_e, w_q, w_k = lin.weight.split(d, dim=1)
         node_q = F.linear(x, w_q, lin.bias)[:, :, None]  # [S, m, 1, d]
         node_k = F.linear(x, w_k)[:, None]  # [S, 1, m, d]

@@ -12,18 +12,21 @@ keys; the fusion transformer works on size classes of packed scenes in cache-siz
 
 from __future__ import annotations
 
+from typing import cast
+
 import torch
 from tensordict import TensorDict
 from torch import nn
 
 from trajbench.forecast import Forecast, Predictor
 from trajbench.losses import DGFNetLossConfig, dgfnet_loss
+from trajbench.predictors.modules import ActorEncoder
 
 from .attention import QueryInteraction, SceneInteraction
 from .config import DGFNetConfig
 from .decoders import FinalDecoder, FutureEncoder, TrajectoryDecoder, difficulty_keep
-from .encoders import ActorEncoder, MapEncoder
-from .fusion import FusionNet
+from .encoders import MapEncoder
+from .fusion import FusionLayer, FusionNet
 
 FOCAL = 3
 
@@ -51,7 +54,7 @@ class DGFNet(Predictor):
     )
 
     @property
-    def layout(self) -> str | None:  # type: ignore[override]
+    def layout(self) -> str | None:  # type: ignore[override]  # per instance, base: ClassVar
         """``"av1"`` / ``"av2"`` from the config's input sizes (None for custom sizes: any)."""
         return self.config.layout
 
@@ -78,7 +81,7 @@ class DGFNet(Predictor):
                 cfg.dropout,
             )
             for layer in self.ac_am_fusion.fuse_scene.fusion:
-                layer.checkpoint_tiles = cfg.checkpoint_fusion
+                cast(FusionLayer, layer).checkpoint_tiles = cfg.checkpoint_fusion
         if cfg.scene_branch:
             self.actor_net_sc = ActorEncoder(cfg.in_actor, d, cfg.n_fpn_scale, cfg.num_groups)
             self.lane_net_sc = MapEncoder(cfg.in_lane_sc, d)
@@ -104,7 +107,11 @@ class DGFNet(Predictor):
         agent_mask = batch["agents", "mask"].bool()
         lane_mask = batch["lanes", "mask"].bool()
         extras: dict[str, torch.Tensor] = {}
-        agent_ac = scene_agents = lanes_sc = None
+        # which of these exist depends on the config (validated in `DGFNetConfig.__post_init__`)
+        agent_ac: torch.Tensor | None = None
+        scene_agents: torch.Tensor | None = None
+        lanes_sc: torch.Tensor | None = None
+        future: torch.Tensor | None = None
         if cfg.agent_branch:
             actors = _encode_rows(self.actor_net_ac, batch["agents", "history"], agent_mask)
             lanes = _encode_rows(self.lane_net_ac, batch["lanes", "features"], lane_mask)
@@ -113,7 +120,6 @@ class DGFNet(Predictor):
             actors_sc = _encode_rows(self.actor_net_sc, batch["agents", "history_sc"], agent_mask)
             lanes_sc = _encode_rows(self.lane_net_sc, batch["lanes", "features_sc"], lane_mask)
             scene_agents = self.interaction_module_sc_am(actors_sc, lanes_sc, agent_mask, lane_mask)
-        future = None
         if cfg.first_stage:
             first = self.trajectory_decoder_fe(scene_agents)
             extras["first_stage"] = first
@@ -128,10 +134,13 @@ class DGFNet(Predictor):
         elif kind == "scene":
             feat = scene_agents
         elif kind == "agent+scene":
+            assert agent_ac is not None and scene_agents is not None
             feat = torch.cat([agent_ac, scene_agents], dim=-1)
         elif kind == "agent+future":
+            assert agent_ac is not None and future is not None
             feat = torch.cat([agent_ac, future], dim=-1)
         else:  # "ffi+scene"
+            assert scene_agents is not None
             h = self.interaction_module_af(agent_ac, future, agent_mask, agent_mask)
             o = self.interaction_module_al(h, lanes_sc, agent_mask, lane_mask)
             feat = torch.cat([o, scene_agents], dim=-1)

@@ -91,12 +91,3 @@ def dgfnet_dm_sff(config: DGFNetConfig) -> DGFNet:
     """DGFNet ablation w/ DM+SFF: masked future features replace the scene stream, no FFI."""
     return DGFNet(config)
 
-
-ROWS: dict[str, type[DGFNetConfig]] = {
-    "dgfnet": DGFNetConfig,
-    "dgfnet_scene_base": DGFNetSceneBaseConfig,
-    "dgfnet_agent_base": DGFNetAgentBaseConfig,
-    "dgfnet_sff": DGFNetSFFConfig,
-    "dgfnet_ffi_sff": DGFNetFFISFFConfig,
-    "dgfnet_dm_sff": DGFNetDMSFFConfig,
-}

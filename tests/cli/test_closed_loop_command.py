@@ -83,10 +83,10 @@ def test_bad_scenario_is_reported_and_skipped(av2_root, tmp_path, capsys):
     assert "1 scenario(s) skipped" in text
 
 
-def test_needs_a_policy(av2_root, tmp_path):
-    with pytest.raises(SystemExit, match="--predictor NAME, --run RUN_DIR or --log-replay"):
-        main(["closed-loop", "--dataset", "av2", "--root", str(av2_root), "--out",
-              str(tmp_path)])
+def test_needs_a_policy(av2_root, tmp_path, capsys):
+    assert main(["closed-loop", "--dataset", "av2", "--root", str(av2_root), "--out",
+                 str(tmp_path)]) == 2
+    assert "--predictor NAME, --run RUN_DIR or --log-replay" in capsys.readouterr().err
 
 
 def test_trained_dgfnet_run_on_synthetic_av1(tmp_path, capsys):
@@ -111,9 +111,10 @@ def test_trained_dgfnet_run_on_synthetic_av1(tmp_path, capsys):
     assert [r["replans"] for r in result["scenarios"]] == [3, 3]  # AV1: 30 steps, replan 10
     agg = result["aggregate"]
     assert agg["num_agents"] == 2 and math.isfinite(agg["ade"]) and agg["offroad_rate"] is not None
-    with pytest.raises(SystemExit, match="is a dgfnet_scene_base run, not lanegcn"):
-        main(["closed-loop", "--run", str(tmp_path / "run"), "--predictor", "lanegcn", "--out",
-              str(Path(tmp_path / "x"))])
+    capsys.readouterr()
+    assert main(["closed-loop", "--run", str(tmp_path / "run"), "--predictor", "lanegcn",
+                 "--out", str(Path(tmp_path / "x"))]) == 2
+    assert "is a dgfnet_scene_base run, not lanegcn" in capsys.readouterr().err
 
 
 #: DGFNet at the AV2 sizes of Appendix C (48 observed / 60 future steps, 4 FPN scales)

@@ -60,9 +60,10 @@ def test_ensemble_of_stores(cv_eval, tmp_path):
     np.testing.assert_allclose(merged.probs.sum(axis=1), 1.0, atol=1e-9)
 
 
-def test_ensemble_needs_two_stores(cv_eval, tmp_path):
-    with pytest.raises(SystemExit, match="at least two"):
-        main(["ensemble", "--predictions", str(cv_eval), "--out", str(tmp_path / "x.parquet")])
+def test_ensemble_needs_two_stores(cv_eval, tmp_path, capsys):
+    assert main(["ensemble", "--predictions", str(cv_eval), "--out",
+                 str(tmp_path / "x.parquet")]) == 2
+    assert "at least two" in capsys.readouterr().err
 
 
 def test_eval_of_a_training_free_predictor_follows_the_data_horizon(av2_root, tmp_path):

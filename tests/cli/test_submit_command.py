@@ -1,4 +1,4 @@
-"""``trajbench submit`` and ``trajbench score-submission`` end to end on the real AV2 samples."""
+"""``trajbench submit`` and ``trajbench score --submission`` end to end on the real AV2 samples."""
 
 from __future__ import annotations
 
@@ -40,7 +40,7 @@ def test_submit_then_score_submission(av2_root, val, tmp_path, capsys):
             capsys.readouterr().out
         assert len(ChallengeSubmission.from_parquet(out).predictions) == 19
         result = tmp_path / f"score-{multi}.json"
-        assert main(["score-submission", "--submission", str(out), "--dataset", "av2",
+        assert main(["score", "--submission", str(out), "--dataset", "av2",
                      "--root", str(av2_root), "--split", "val", "--json", str(result),
                      "--no-progress"]) == 0
         printed = capsys.readouterr().out
@@ -65,7 +65,7 @@ def test_refusals_name_scenario_and_track(av2_root, val, tmp_path, capsys):
     # without --root the store alone is fine; scoring the file then finds the gap
     assert main(["submit", "--predictions", str(tmp_path / "partial.parquet"), "--format",
                  "av2", "--out", str(out)]) == 0
-    argv = ["score-submission", "--submission", str(out), "--dataset", "av2", "--root",
+    argv = ["score", "--submission", str(out), "--dataset", "av2", "--root",
             str(av2_root), "--split", "val", "--no-progress"]
     capsys.readouterr()
     assert main(argv) == 2

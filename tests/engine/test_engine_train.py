@@ -14,7 +14,7 @@ from conftest import SMALL_DGFNET, train_args
 
 from trajbench.cli import main
 from trajbench.data.batch import SceneDataset, collate_scenes
-from trajbench.engine import find_run, is_done, load_model, make_spec, run_hash, train
+from trajbench.engine import find_run, is_done, load_model, make_spec, run_hash, train_run
 from trajbench.engine.runs import RunMismatchError, RunSpec, load_checkpoint, read_config
 
 
@@ -83,16 +83,16 @@ def test_same_command_twice_gives_identical_metrics(reference_run: Path, engine_
 
 def test_load_model_round_trip(engine_data, workdir, tmp_path):
     spec = _spec(engine_data, epochs=1)
-    result = train(spec, tmp_path / "run", workdir=workdir, threads=1, progress=False)
+    result = train_run(spec, tmp_path / "run", workdir=workdir, threads=1, progress=False)
     model, info = load_model(tmp_path / "run", "last")
-    assert not model.training and info["run_id"] == result.run_id and info["epoch"] == 1
+    assert not model.training and info.run_id == result.run_id and info.epoch == 1
     cache = next((workdir / "cache").glob("av1-val-*"))
     batch = collate_scenes([SceneDataset(cache)[i] for i in range(4)])
     with torch.no_grad():
         a, b = result.model(batch), model(batch)
     assert torch.equal(a.trajs, b.trajs) and torch.equal(a.probs, b.probs)
     best_model, best_info = load_model(tmp_path / "run")  # default: best
-    assert best_info["checkpoint"].endswith("best.pt") and best_info["metrics"]["best_epoch"] == 0
+    assert best_info.checkpoint.name == "best.pt" and best_info.metrics["best_epoch"] == 0
     state = torch.load(tmp_path / "run" / "last.pt", weights_only=True)  # plain types only
     assert set(state) >= {"model", "optimizer", "epoch", "best", "rng", "history"}
 
@@ -100,14 +100,14 @@ def test_load_model_round_trip(engine_data, workdir, tmp_path):
 def test_wrong_run_dir_is_refused_unless_forced(reference_run: Path, engine_data, workdir):
     other = _spec(engine_data, seed=1)
     with pytest.raises(RunMismatchError, match=r"seed.*--force"):
-        train(other, reference_run, workdir=workdir, progress=False)
+        train_run(other, reference_run, workdir=workdir, progress=False)
     assert main(train_args(engine_data, workdir, "ref", seed=1)) == 2  # CLI: error, exit 2
 
 
 def test_force_discards_a_different_run(engine_data, workdir, tmp_path):
     run = tmp_path / "run"
-    train(_spec(engine_data, epochs=1), run, workdir=workdir, threads=1, progress=False)
-    result = train(_spec(engine_data, epochs=1, seed=5), run, workdir=workdir, threads=1,
+    train_run(_spec(engine_data, epochs=1), run, workdir=workdir, threads=1, progress=False)
+    result = train_run(_spec(engine_data, epochs=1, seed=5), run, workdir=workdir, threads=1,
                    progress=False, force=True)
     assert read_config(run)["run_id"] == result.run_id and not result.skipped
 

@@ -12,7 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from trajbench.experiments.reproduce import ReproduceSetup, plan_commands, reproduce
+from trajbench.cli.requests import command_line
+from trajbench.experiments.reproduce import ReproduceSetup, pending_requests, reproduce
 from trajbench.experiments.specs import SCALES, load_table
 
 TINY = SCALES["smoke"].with_(epochs=1, batch_size=4, synthetic_train=8, synthetic_val=4)
@@ -57,7 +58,7 @@ def test_every_table_runs_at_a_tiny_size(table, workdir):
         single, ensemble = result.rows
         assert len(single.values["min_fde_k6"]) == 2 and len(ensemble.values["min_fde_k6"]) == 1
     # everything is finished now: the plan is empty and a rerun trains nothing
-    assert plan_commands(spec, _setup(workdir, seeds=seeds)) == []
+    assert pending_requests(spec, _setup(workdir, seeds=seeds)) == []
 
 
 def test_reproduce_resumes_after_kill(workdir, tmp_path):
@@ -93,6 +94,6 @@ def test_reproduce_resumes_after_kill(workdir, tmp_path):
 
 
 def test_plan_prints_one_command_per_pending_step(tmp_path):
-    lines = plan_commands(load_table("ablation"), _setup(tmp_path))
+    lines = [command_line(r) for r in pending_requests(load_table("ablation"), _setup(tmp_path))]
     assert sum(line.startswith("trajbench train ") for line in lines) == 6
     assert sum(line.startswith("trajbench eval ") for line in lines) == 7

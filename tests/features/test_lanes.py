@@ -6,10 +6,11 @@ import math
 
 import numpy as np
 import pytest
+from lane_arrays import build_lane_arrays
 
 from trajbench.features.config import FeatureConfig
 from trajbench.features.frames import SceneFrame
-from trajbench.features.lanes import build_lane_arrays, crossability, segment_samples
+from trajbench.features.lanes import crossability, segment_samples
 from trajbench.scene import LaneMarkType, LaneSegment, LaneType, TurnDirection
 
 IDENTITY = SceneFrame(origin=np.zeros(2), theta=0.0)

@@ -9,10 +9,10 @@ from __future__ import annotations
 
 import pytest
 import torch
+from dgfnet_synthetic import random_batch
 
 from trajbench.predictors.dgfnet import DGFNetConfig
 from trajbench.predictors.dgfnet.fusion import query_tiles
-from trajbench.predictors.dgfnet.synthetic import random_batch
 from trajbench.registry import PREDICTORS
 
 COUNTS = {

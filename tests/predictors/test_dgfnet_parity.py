@@ -12,9 +12,9 @@ from pathlib import Path
 
 import pytest
 import torch
+from dgfnet_reference import padded_batch_from_reference
 
 from trajbench.predictors.dgfnet import DGFNet, load_reference_state_dict
-from trajbench.predictors.dgfnet.importer import padded_batch_from_reference
 
 FIXTURES = Path(__file__).resolve().parents[2].parent / "shared" / "fixtures" / "dgfnet-reference"
 

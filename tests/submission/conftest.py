@@ -41,13 +41,13 @@ def av2_val_expected(av2_root: Path):
 
 
 def _cv_store(root: Path, split: str, tmp: Path) -> PredictionStore:
-    from trajbench.engine.evaluate import evaluate
+    from trajbench.engine.predict import evaluate_model
     from trajbench.registry import PREDICTORS
 
     torch.set_num_threads(1)
     model = PREDICTORS.get("constant_velocity").build(future_steps=60)
-    result = evaluate(model, Provenance("av2", split, "constant_velocity"), root, tmp / split,
-                      tmp / "cache", progress=False)
+    result = evaluate_model(model, Provenance("av2", split, "constant_velocity"), Av2Adapter(),
+                            root, tmp / split, tmp / "cache", progress=False)
     return PredictionStore.read(result.store_path)
 
 

@@ -1,21 +1,23 @@
-"""The ``trajbench`` command. Run ``trajbench --help`` or ``trajbench COMMAND --help``."""
+"""The ``trajbench`` command: argv → typed requests and calls, nothing else.
+
+Each command group lives in its own module (`data`, `train`, `evaluate`, `experiments`,
+`submit`, `plot`, `closed_loop`, `template`), each with ``register(subparsers)``; shared
+argument handling is in `options`, request ↔ argv rendering in `requests`. No module outside
+this package imports it. Run ``trajbench --help`` or ``trajbench COMMAND --help``.
+"""
 
 from __future__ import annotations
 
 import argparse
 import importlib
-import json
 import sys
-import time
-from pathlib import Path
 
 from trajbench.adapter import DatasetConfigError
-from trajbench.registry import DATASETS, PREDICTORS
 
-#: modules that add subcommands: each has ``register(subparsers)`` (imports kept lazy inside)
-COMMAND_MODULES: tuple[str, ...] = ("trajbench.cli.train", "trajbench.cli.evaluate",
-                                      "trajbench.cli.plot", "trajbench.cli.submit",
-                                      "trajbench.cli.closed_loop")
+#: the command modules, in the order their commands are listed by ``--help``
+COMMAND_MODULES: tuple[str, ...] = tuple(
+    f"trajbench.cli.{name}" for name in ("data", "train", "evaluate", "experiments", "submit",
+                                         "plot", "closed_loop", "template"))
 
 EPILOG = """\
 typical session:
@@ -31,295 +33,12 @@ maps with --map-dir), synthetic (output of `trajbench data synth`, either format
 """
 
 
-def _parse_options(pairs: list[str]) -> dict[str, object]:
-    """``key=value`` pairs; values parsed as JSON when possible (numbers, true/false, null)."""
-    out: dict[str, object] = {}
-    for pair in pairs:
-        key, sep, value = pair.partition("=")
-        if not sep:
-            raise SystemExit(f"error: expected key=value, got {pair!r}")
-        try:
-            out[key] = json.loads(value)
-        except json.JSONDecodeError:
-            out[key] = value
-    return out
-
-
-def _param_count(entry) -> str:
-    """Parameter count of a predictor built with its default config, for ``list --params``."""
-    try:
-        model = entry.build()
-    except Exception as exc:  # a plugin that cannot be built still gets listed
-        return f"[cannot build: {type(exc).__name__}]"
-    return f"{sum(p.numel() for p in model.parameters()):>11,}"
-
-
-def cmd_list(args: argparse.Namespace) -> int:
-    for title, registry in (("predictors", PREDICTORS), ("datasets", DATASETS)):
-        entries = list(registry)
-        print(f"{title}:")
-        if not entries:
-            print("  (none registered)")
-        width = max((len(e.name) for e in entries), default=0)
-        for e in entries:
-            params = f"  {_param_count(e)}" if args.params and registry is PREDICTORS else ""
-            print(f"  {e.name:<{width}}{params}  {e.description}")
-        for name, err in registry.load_errors.items():
-            print(f"  {name:<{width}}  [failed to load: {err}]")
-    return 0
-
-
-def cmd_synth(args: argparse.Namespace) -> int:
-    from trajbench.datasets.synthetic import generate
-
-    report = generate(args.format, Path(args.out), args.scenes, seed=args.seed, split=args.split,
-                      workers=args.workers, progress=not args.no_progress)
-    folder = Path(args.out) / args.split
-    print(f"wrote {args.scenes} {args.format} scenes ({args.split}) to {folder} in "
-          f"{report.seconds:.1f} s")
-    return 0
-
-
-def _build_adapter(name: str, options: dict[str, object]):
-    entry = DATASETS.get(name)
-    return entry.build(**options) if entry.config is not None else entry.factory(**options)
-
-
-def cmd_preprocess(args: argparse.Namespace) -> int:
-    from trajbench.data.preprocess import preprocess
-    from trajbench.features.config import FeatureConfig
-
-    options = _parse_options(args.option)
-    if args.map_dir:
-        options["map_dir"] = args.map_dir
-    adapter = _build_adapter(args.dataset, options)
-    overrides = _parse_options(args.set)
-    config = None
-    if args.layout or overrides:
-        layout = args.layout or adapter.data_format(Path(args.root), args.split)
-        config = FeatureConfig.for_dataset(layout, **overrides)
-    report = preprocess(adapter, args.root, args.split, args.out, config=config,
-                        workers=args.workers, shard_size=args.shard_size, limit=args.limit,
-                        progress=not args.no_progress, dataset_name=args.dataset)
-    print(report.summary())
-    return 0
-
-
-def _inspect_adapter(path: Path, map_dir: str | None):
-    if path.is_dir():
-        found = sorted(path.glob("scenario_*.parquet"))
-        if not found:
-            raise SystemExit(f"error: {path}: no scenario_*.parquet in this folder")
-        path = found[0]
-    if path.suffix == ".parquet":
-        from trajbench.datasets.argoverse2 import Av2Adapter
-
-        return Av2Adapter(), path
-    if path.suffix == ".csv":
-        from trajbench.datasets.argoverse1 import Av1Adapter
-
-        return Av1Adapter(map_dir=map_dir), path
-    raise SystemExit(f"error: {path}: expected an AV2 scenario .parquet (or its folder) or an "
-                     "AV1 .csv")
-
-
-def _guess_split(path: Path, dataset: str) -> str:
-    candidates = (path.parent.parent.name, path.parent.name, path.parent.parent.parent.name)
-    for name in candidates:
-        if name in ("train", "val", "test"):
-            return name
-    if dataset == "av2":
-        import pyarrow.parquet as pq
-
-        try:
-            steps = pq.read_table(path, columns=["timestep"]).column("timestep").to_pylist()
-        except Exception:  # the adapter reports unreadable files properly
-            return "val"
-        return "test" if steps and max(steps) < 50 else "val"
-    return "val"
-
-
-def scene_summary(scene) -> dict:
-    """Machine-readable summary of a `Scene` (used by ``inspect --json``)."""
-    from trajbench.scene import TrackCategory
-
-    t = scene.tracks
-    return {
-        "scenario_id": scene.meta.scenario_id,
-        "dataset": scene.meta.dataset,
-        "split": scene.meta.split,
-        "city": scene.meta.city,
-        "source": scene.meta.source,
-        "num_steps": scene.num_steps,
-        "observed_steps": scene.meta.observed_steps,
-        "future_steps": scene.meta.future_steps,
-        "map_available": scene.meta.map_available,
-        "focal_track_id": scene.focal_id,
-        "tracks": [
-            {"id": t.ids[i], "object_type": t.object_types[i].value,
-             "category": TrackCategory(int(t.categories[i])).name.lower(),
-             "valid_steps": int(t.num_valid_steps[i])}
-            for i in range(len(t))
-        ],
-        "lane_segment_ids": scene.map.lane_ids,
-        "num_drivable_areas": len(scene.map.drivable_areas),
-        "num_pedestrian_crossings": len(scene.map.crossings),
-        "has_drivable_raster": scene.map.raster is not None,
-    }
-
-
-def cmd_inspect(args: argparse.Namespace) -> int:
-    from collections import Counter
-
-    from trajbench.scene import SceneError
-
-    adapter, path = _inspect_adapter(Path(args.path), args.map_dir)
-    split = args.split or _guess_split(path, adapter.name)
-    try:
-        scene = adapter.load(path, split)
-    except SceneError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    info = scene_summary(scene)
-    if args.json:
-        print(json.dumps(info, indent=2))
-        return 0
-    cats = Counter(tr["category"] for tr in info["tracks"])
-    types = Counter(tr["object_type"] for tr in info["tracks"])
-    dt = float(scene.timestamps[1] - scene.timestamps[0]) if scene.num_steps > 1 else 0.0
-    print(f"scenario {info['scenario_id']}  ({info['dataset']}, split {split}, city "
-          f"{info['city']})")
-    print(f"  source: {info['source']}")
-    print(f"  frames: {info['num_steps']} steps = {info['observed_steps']} observed + "
-          f"{info['future_steps']} future, dt {dt:.3f} s")
-    print(f"  tracks: {len(info['tracks'])}  by category: "
-          + ", ".join(f"{k} {v}" for k, v in sorted(cats.items())))
-    print("          by type: " + ", ".join(f"{k} {v}" for k, v in types.most_common()))
-    focal = next(tr for tr in info["tracks"] if tr["category"] == "focal")
-    print(f"  focal: {focal['id']} ({focal['object_type']}), valid {focal['valid_steps']}/"
-          f"{info['num_steps']} steps")
-    print(f"  map: {len(info['lane_segment_ids'])} lane segments, {info['num_drivable_areas']} "
-          f"drivable areas, {info['num_pedestrian_crossings']} pedestrian crossings"
-          + (", drivable raster" if info["has_drivable_raster"] else "")
-          + ("" if info["map_available"] else " (no map)"))
-    return 0
-
-
-def cmd_import_checkpoint(args: argparse.Namespace) -> int:
-    import torch
-
-    from trajbench.predictors.dgfnet.importer import from_reference_checkpoint
-
-    model = from_reference_checkpoint(args.checkpoint)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    torch.save({"predictor": "dgfnet", "state_dict": model.state_dict()}, out)
-    count = sum(p.numel() for p in model.parameters())
-    print(f"imported {args.checkpoint} into trajbench's dgfnet ({count:,} parameters); "
-          f"wrote {out} (load with torch.load(path, weights_only=True))")
-    return 0
-
-
-def cmd_quickstart(args: argparse.Namespace) -> int:
-    from trajbench.data.batch import SceneDataset, collate_scenes
-    from trajbench.data.preprocess import preprocess
-    from trajbench.datasets.synthetic import generate
-
-    out = Path(args.out)
-    t0 = time.perf_counter()
-    print(f"[1/3] synthesising {args.scenes} AV2-format scenes into {out / 'data'}")
-    generate("av2", out / "data", args.scenes, seed=args.seed, split="train",
-             workers=args.workers, progress=True)
-    print(f"[2/3] preprocessing into {out / 'cache'}")
-    report = preprocess(DATASETS.get("synthetic").build(), out / "data", "train", out / "cache",
-                        workers=args.workers, shard_size=16, dataset_name="synthetic")
-    print(report.summary())
-    print("[3/3] one padded batch from the cache:")
-    ds = SceneDataset(report.cache_dir)
-    batch = collate_scenes([ds[i] for i in range(min(8, len(ds)))])
-    for key in ("agents/history", "agents/future", "lanes/features", "rpe"):
-        print(f"  {key:<16} {tuple(batch[tuple(key.split('/'))].shape)}")
-    agents = batch["agents", "mask"].sum(1).float()
-    print(f"  agents per scene: mean {agents.mean():.1f}, lanes per scene: mean "
-          f"{batch['lanes', 'mask'].sum(1).float().mean():.1f}")
-    print(f"done in {time.perf_counter() - t0:.1f} s; cache at {report.cache_dir}")
-    return 0
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="trajbench", formatter_class=argparse.RawDescriptionHelpFormatter, epilog=EPILOG,
         description="Benchmark suite for multi-agent trajectory predictors (DGFNet and "
                     "baselines) on Argoverse 1, Argoverse 2 and synthetic data.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-
-    p = sub.add_parser("list", help="registered predictors and datasets")
-    p.add_argument("--params", action="store_true", help="also print each predictor's "
-                   "parameter count (default config)")
-    p.set_defaults(func=cmd_list)
-
-    data = sub.add_parser("data", help="data utilities (synth)")
-    data_sub = data.add_subparsers(dest="data_command", metavar="ACTION", required=True)
-    p = data_sub.add_parser("synth", help="write procedural synthetic AV2/AV1-format files",
-                            description="Write a deterministic synthetic dataset in real AV2 "
-                                        "(parquet + map JSON) or AV1 (CSV + vector-map XML + "
-                                        "raster) format.")
-    p.add_argument("--format", choices=("av2", "av1"), required=True)
-    p.add_argument("--out", required=True, help="output root (files go to OUT/<split>/...)")
-    p.add_argument("--scenes", type=int, required=True, help="number of scenes")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--split", default="train", help="train, val or test (test: history only)")
-    p.add_argument("--workers", type=int, default=1)
-    p.add_argument("--no-progress", action="store_true")
-    p.set_defaults(func=cmd_synth)
-
-    p = sub.add_parser("preprocess", help="compute features into a sharded, resumable cache",
-                       description="Featurise every scenario of a split (parallel, resumable: "
-                                   "re-run the same command after an interruption). Bad "
-                                   "scenarios are reported and skipped.")
-    p.add_argument("--dataset", required=True, help="registry name: av2, av1, synthetic, ...")
-    p.add_argument("--root", required=True, help="dataset root (contains the split folders)")
-    p.add_argument("--split", required=True)
-    p.add_argument("--out", required=True, help="cache parent folder")
-    p.add_argument("--workers", type=int, default=1)
-    p.add_argument("--shard-size", type=int, default=128)
-    p.add_argument("--limit", type=int, default=None, help="only the first N scenarios")
-    p.add_argument("--map-dir", default=None, help="AV1 map_files folder (av1 only)")
-    p.add_argument("--layout", choices=("av1", "av2"), default=None,
-                   help="feature layout (default: the dataset's)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a FeatureConfig field, e.g. --set lane_graph=false")
-    p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
-                   help="dataset adapter option, e.g. --option map_radius=100")
-    p.add_argument("--no-progress", action="store_true")
-    p.set_defaults(func=cmd_preprocess)
-
-    p = sub.add_parser("inspect", help="summarise one scenario file",
-                       description="Summarise a scenario: tracks by category and type, lanes, "
-                                   "frames. PATH is an AV2 scenario parquet (or its folder) or "
-                                   "an AV1 CSV.")
-    p.add_argument("path", metavar="PATH")
-    p.add_argument("--json", action="store_true", help="machine-readable output")
-    p.add_argument("--split", default=None, help="default: from the path (train/val/test)")
-    p.add_argument("--map-dir", default=None, help="AV1 map_files folder")
-    p.set_defaults(func=cmd_inspect)
-
-    p = sub.add_parser("import-checkpoint", help="import an authors' DGFNet checkpoint",
-                       description="Load a checkpoint or state dict saved by the reference "
-                                   "DGFNet code (strict key and shape check) and write it as a "
-                                   "trajbench dgfnet state dict.")
-    p.add_argument("checkpoint", help="reference .pt/.tar file (state dict, or a dict holding it)")
-    p.add_argument("--out", required=True, help="output .pt file")
-    p.set_defaults(func=cmd_import_checkpoint)
-
-    p = sub.add_parser("quickstart", help="synthesise, preprocess and batch a small dataset",
-                       description="The embedded default job: synthesise a small AV2-format "
-                                   "dataset, preprocess it into a cache, print a summary.")
-    p.add_argument("--out", default="quickstart", help="working folder (default: ./quickstart)")
-    p.add_argument("--scenes", type=int, default=200)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--workers", type=int, default=2)
-    p.set_defaults(func=cmd_quickstart)
     for module in COMMAND_MODULES:
         importlib.import_module(module).register(sub)
     return parser

@@ -10,12 +10,13 @@ finished scenario: a re-run with the same settings resumes), and prints a table.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import math
 import sys
 from pathlib import Path
 from typing import Any
+
+from trajbench.cli.options import parse_assignments
 
 TABLE_COLUMNS = (("ADE", "ade"), ("FDE", "fde"), ("coll", "collision_rate"),
                  ("coll<1m", "collision_rate_distance"), ("log coll", "log_collision_rate"),
@@ -52,7 +53,6 @@ def format_table(result: dict[str, Any]) -> str:
 
 def _policy(args: argparse.Namespace) -> tuple[Any, dict[str, Any], dict[str, Any]]:
     """(policy, description for the JSON, dataset settings from a run or {})."""
-    from trajbench.cli import _parse_options
     from trajbench.sim.policy import LogReplayPolicy, PredictAndCommitPolicy
 
     if args.log_replay:
@@ -61,21 +61,21 @@ def _policy(args: argparse.Namespace) -> tuple[Any, dict[str, Any], dict[str, An
         from trajbench.engine.runs import load_model
 
         model, info = load_model(args.run, args.checkpoint, device=args.device)
-        spec = info["spec"]
-        if args.predictor and args.predictor != spec["predictor"]:
-            raise SystemExit(f"error: {args.run} is a {spec['predictor']} run, not "
+        spec = info.spec
+        if args.predictor and args.predictor != spec.predictor:
+            raise ValueError(f"--run {args.run} is a {spec.predictor} run, not "
                              f"{args.predictor}")
-        described = {"policy": "predict_and_commit", "predictor": spec["predictor"],
-                     "run_id": info["run_id"], "checkpoint": info["checkpoint"],
-                     "epoch": info["epoch"]}
-        data = {"dataset": spec["dataset"], "root": spec["root"], "options": spec["options"]}
+        described = {"policy": "predict_and_commit", "predictor": spec.predictor,
+                     "run_id": info.run_id, "checkpoint": str(info.checkpoint),
+                     "epoch": info.epoch}
+        data = {"dataset": spec.dataset, "root": spec.root, "options": spec.options}
     else:
         if not args.predictor:
-            raise SystemExit("error: closed-loop needs --predictor NAME, --run RUN_DIR or "
+            raise ValueError("closed-loop needs --predictor NAME, --run RUN_DIR or "
                              "--log-replay")
         from trajbench.registry import PREDICTORS
 
-        overrides = _parse_options(args.set)
+        overrides = parse_assignments(args.set, "--set")
         model = PREDICTORS.get(args.predictor).build(**overrides)
         if any(p.requires_grad for p in model.parameters()):
             print(f"note: {args.predictor} runs with untrained (random) weights; pass --run")
@@ -89,8 +89,8 @@ def _policy(args: argparse.Namespace) -> tuple[Any, dict[str, Any], dict[str, An
 def cmd_closed_loop(args: argparse.Namespace) -> int:
     import torch
 
-    from trajbench.cli import _build_adapter, _parse_options
-    from trajbench.io import atomic_write_text
+    from trajbench.io import atomic_write_text, stable_digest
+    from trajbench.registry import build_adapter
     from trajbench.sim.env import SimConfig
     from trajbench.sim.rollout import closed_loop
 
@@ -100,15 +100,14 @@ def cmd_closed_loop(args: argparse.Namespace) -> int:
     dataset = args.dataset or data.get("dataset")
     root = args.root or data.get("root")
     if not (dataset and root):
-        raise SystemExit("error: closed-loop needs --dataset and --root (or a --run)")
-    options = {**data.get("options", {}), **_parse_options(args.option)}
-    adapter = _build_adapter(dataset, options)
+        raise ValueError("closed-loop needs --dataset and --root (or a --run)")
+    options = {**data.get("options", {}), **parse_assignments(args.option, "--option")}
+    adapter = build_adapter(dataset, options)
     config = SimConfig(history_steps=args.history, controlled=args.controlled,
                        collision=args.collision)
     settings = {"dataset": dataset, "root": str(root), "split": args.split, "options": options,
                 **described}
-    tag = hashlib.sha256(json.dumps([settings, repr(config)], sort_keys=True,
-                                    default=str).encode()).hexdigest()[:16]
+    tag = stable_digest([settings, repr(config)])
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
 

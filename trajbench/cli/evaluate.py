@@ -1,8 +1,5 @@
-"""The ``eval``, ``score``, ``ensemble`` and ``reproduce`` subcommands (see `trajbench.cli`).
-
-A prediction store argument (``--predictions``) is a ``.parquet`` file or a folder holding
-``predictions.parquet`` (what ``eval --out DIR`` and ``ensemble --out DIR`` write).
-"""
+"""``trajbench eval`` (argv ↔ `EvalRequest`, then `trajbench.engine.evaluate`), ``score`` (a
+store or a challenge submission against ground truth) and ``ensemble`` (K-means of stores)."""
 
 from __future__ import annotations
 
@@ -10,78 +7,65 @@ import argparse
 import json
 from pathlib import Path
 
+from trajbench.cli.options import (
+    adapter_options,
+    add_option_argument,
+    add_set_argument,
+    format_assignments,
+    parse_assignments,
+    store_path,
+)
+from trajbench.engine.requests import EvalRequest
 
-def _options(pairs: list[str]) -> dict:
-    from trajbench.cli import _parse_options
-
-    return _parse_options(pairs)
+_DEFAULTS = EvalRequest(out=Path(), run=Path())
 
 
-def store_path(path: str | Path) -> Path:
-    """``path`` itself, or ``path/predictions.parquet`` for a folder."""
-    p = Path(path)
-    return p / "predictions.parquet" if p.is_dir() or not p.suffix else p
+def eval_request(args: argparse.Namespace) -> EvalRequest:
+    """The `EvalRequest` of parsed ``trajbench eval`` arguments."""
+    return EvalRequest(
+        out=Path(args.out), split=args.split, run=Path(args.run) if args.run else None,
+        checkpoint=args.checkpoint, predictor=args.predictor, dataset=args.dataset,
+        root=Path(args.root) if args.root else None,
+        options=parse_assignments(args.option, "--option"),
+        overrides=parse_assignments(args.set, "--set"), limit=args.limit,
+        cache=Path(args.cache) if args.cache else None, batch_size=args.batch_size,
+        device=args.device, threads=args.threads, progress=not args.no_progress)
 
 
-def _horizon_overrides(predictor: str, overrides: dict, dataset: str, root: str, split: str,
-                       options: dict) -> dict:
-    """A training-free predictor with a ``future_steps`` field predicts the data's horizon
-    (AV1 30, AV2 60 steps) unless ``--set future_steps=...`` says otherwise."""
-    from dataclasses import fields, is_dataclass
-
-    from trajbench.features.config import FeatureConfig
-    from trajbench.registry import DATASETS, PREDICTORS
-
-    config = PREDICTORS.get(predictor).config
-    if "future_steps" in overrides or not (
-        is_dataclass(config) and "future_steps" in {f.name for f in fields(config)}
-    ):
-        return overrides
-    layout = DATASETS.get(dataset).build(**options).data_format(Path(root), split)
-    return {**overrides, "future_steps": FeatureConfig.for_dataset(layout).future_steps}
+def eval_argv(request: EvalRequest) -> list[str]:
+    """``trajbench eval`` arguments of `request` (the inverse of `eval_request`)."""
+    r, d = request, _DEFAULTS
+    argv = ["eval"]
+    for flag, value, default in (("--run", r.run, None), ("--checkpoint", r.checkpoint,
+                                                           d.checkpoint),
+                                 ("--predictor", r.predictor, None),
+                                 ("--dataset", r.dataset, None), ("--root", r.root, None)):
+        if value != default:
+            argv += [flag, str(value)]
+    argv += format_assignments("--option", r.options) + format_assignments("--set", r.overrides)
+    argv += ["--split", r.split, "--out", str(r.out)]
+    for flag, value, default in (("--limit", r.limit, None), ("--cache", r.cache, None),
+                                 ("--batch-size", r.batch_size, d.batch_size),
+                                 ("--device", r.device, d.device),
+                                 ("--threads", r.threads, None)):
+        if value != default:
+            argv += [flag, str(value)]
+    if not r.progress:
+        argv.append("--no-progress")
+    return argv
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    import torch
+    from trajbench.engine import evaluate
 
-    from trajbench.engine.evaluate import evaluate
-    from trajbench.evaluation.store import Provenance
-    from trajbench.experiments.specs import _digest
-    from trajbench.registry import PREDICTORS
-
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    if args.run:
-        from trajbench.engine.runs import load_model
-
-        model, info = load_model(args.run, args.checkpoint, device=args.device)
-        spec = info["spec"]
-        dataset, options = spec["dataset"], dict(spec["options"])
-        root = args.root or spec["root"]
-        limit = args.limit if args.limit is not None else (
-            spec.get("limit_val") if args.split == "val" else None)
-        provenance = Provenance(dataset, args.split, spec["predictor"], run_id=info["run_id"],
-                                checkpoint=info["checkpoint"], config_hash=info["run_id"],
-                                extra={"epoch": info["epoch"], "seed": spec["seed"]})
-        cache = Path(args.cache) if args.cache else Path(args.run).resolve().parent / "cache"
-    else:
-        if not (args.predictor and args.dataset and args.root):
-            raise SystemExit("error: eval needs --run RUN_DIR, or --predictor, --dataset and "
-                             "--root")
-        overrides = _horizon_overrides(args.predictor, _options(args.set), args.dataset,
-                                       args.root, args.split, _options(args.option))
-        model = PREDICTORS.get(args.predictor).build(**overrides)
-        if any(p.requires_grad for p in model.parameters()):
-            print(f"note: {args.predictor} is evaluated with untrained (random) weights")
-        dataset, root, options, limit = args.dataset, args.root, _options(args.option), args.limit
-        provenance = Provenance(dataset, args.split, args.predictor, config_hash=_digest(
-            {"predictor": args.predictor, "overrides": overrides}))
-        cache = Path(args.cache) if args.cache else Path(args.out).resolve().parent / "cache"
-    result = evaluate(model, provenance, root, args.out, cache, options, limit,
-                      args.batch_size, args.device, progress=not args.no_progress)
+    result = evaluate(eval_request(args))
     print(f"predictions: {result.store_path}")
     if result.metrics is not None:
-        print(json.dumps(result.metrics["metrics"], indent=1, default=float))
+        print(json.dumps(result.metrics.metrics, indent=1, default=float))
+        skipped = result.metrics.skipped_scenarios
+        if skipped:
+            print(f"note: {len(skipped)} scenario(s) of the split could not be preprocessed "
+                  f"and are not scored (listed in metrics.json)")
         print(f"metrics: {result.metrics_path}")
     return 0
 
@@ -90,12 +74,14 @@ def cmd_score(args: argparse.Namespace) -> int:
     from trajbench.evaluation.ground_truth import load_ground_truth
     from trajbench.evaluation.scoring import score_store
     from trajbench.evaluation.store import PredictionStore
-    from trajbench.registry import DATASETS
+    from trajbench.registry import build_adapter
 
     if args.submission:
         return _score_submission(args)
+    if args.partial:
+        raise ValueError("--partial applies to --submission only")
     store = PredictionStore.read(store_path(args.predictions))
-    adapter = DATASETS.get(args.dataset).build(**_options(args.option))
+    adapter = build_adapter(args.dataset, adapter_options(args))
     split = args.split or store.provenance.split
     truth, failures = load_ground_truth(adapter, Path(args.root), split,
                                         scenario_ids=list(store.scenarios()),
@@ -104,12 +90,7 @@ def cmd_score(args: argparse.Namespace) -> int:
         "av1" if adapter.data_format(Path(args.root), split) == "av1" else "av2")
     result = score_store(store, truth, protocol=protocol)
     result["ground_truth_failures"] = failures
-    text = json.dumps(result, indent=1, default=float)
-    if args.json:
-        from trajbench.io import atomic_write_text
-
-        atomic_write_text(Path(args.json), text)
-        print(f"wrote {args.json}")
+    _write_json(args.json, result)
     print(json.dumps({"protocol": protocol, **result["metrics"]}, indent=1, default=float))
     return 0
 
@@ -119,19 +100,23 @@ def _score_submission(args: argparse.Namespace) -> int:
     from trajbench.submission.local import score_submission
 
     if not args.split:
-        raise SystemExit("error: --split is required with --submission (a submission file "
-                         "does not record its split)")
+        raise ValueError("--split is required with --submission (a submission file does not "
+                         "record its split)")
     result = score_submission(args.submission, args.dataset, Path(args.root), args.split,
-                              _options(args.option), args.protocol, partial=args.partial,
+                              adapter_options(args), args.protocol, partial=args.partial,
                               progress=not args.no_progress)
-    if args.json:
-        from trajbench.io import atomic_write_text
-
-        atomic_write_text(Path(args.json), json.dumps(result, indent=1, default=float))
-        print(f"wrote {args.json}")
+    _write_json(args.json, result)
     print(json.dumps({"protocol": result["protocol"], **result["metrics"]}, indent=1,
                      default=float))
     return 0
+
+
+def _write_json(path: str | None, result: dict) -> None:
+    if path:
+        from trajbench.io import atomic_write_text
+
+        atomic_write_text(Path(path), json.dumps(result, indent=1, default=float))
+        print(f"wrote {path}")
 
 
 def cmd_ensemble(args: argparse.Namespace) -> int:
@@ -140,7 +125,7 @@ def cmd_ensemble(args: argparse.Namespace) -> int:
 
     stores = [PredictionStore.read(store_path(p)) for p in args.predictions]
     if len(stores) < 2:
-        raise SystemExit("error: an ensemble needs at least two prediction stores")
+        raise ValueError("--predictions: an ensemble needs at least two prediction stores")
     merged = ensemble_stores(stores, k=args.k, seed=args.seed, multi_world=args.multi_world)
     out = store_path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -149,99 +134,27 @@ def cmd_ensemble(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_reproduce(args: argparse.Namespace) -> int:
-    from trajbench.experiments.reproduce import plan_commands, reproduce
-    from trajbench.experiments.specs import list_tables, load_table
-
-    if args.list:
-        for name in list_tables():
-            spec = load_table(name)
-            kinds = {"rows": "trains every row", "ensemble": "trains the seeds, ensembles them",
-                     "hard_samples": f"ranks scenes by {spec.rank_by}",
-                     "efficiency": "times a batch-1 forward"}
-            print(f"{name:<13} {spec.title} [{len(spec.rows)} rows, {spec.seeds} seed(s), "
-                  f"{kinds[spec.kind]}; split {spec.split}]")
-        return 0
-    setup = _setup(args)
-    if args.plan:
-        lines = plan_commands(load_table(args.table), setup)
-        print("\n".join(lines) if lines else "# every run of this table is finished")
-        return 0
-    result, md, _ = reproduce(args.table, setup, aggregate_only=args.aggregate)
-    print(md.read_text())
-    return 0
-
-
-def _setup(args: argparse.Namespace):
-    """The `ReproduceSetup` of the options shared by ``reproduce`` and ``compare``."""
-    from trajbench.experiments.reproduce import ReproduceSetup
-    from trajbench.experiments.specs import LEADERBOARDS, SCALES
-
-    scale = SCALES[args.scale].with_(
-        epochs=args.epochs, batch_size=args.batch_size, synthetic_train=args.train_scenes,
-        synthetic_val=args.val_scenes,
-    )
-    return ReproduceSetup(
-        dataset=args.dataset, root=Path(args.root) if args.root else None,
-        options=_options(args.option), scale=scale, seeds=args.seeds,
-        workdir=Path(args.workdir), results_dir=Path(args.results or LEADERBOARDS / "results"),
-        progress=not args.no_progress,
-    )
-
-
-def cmd_compare(args: argparse.Namespace) -> int:
-    from trajbench.experiments.compare import compare
-
-    _, md, _ = compare(args.predictors, _setup(args), with_defaults=not args.no_defaults)
-    print(md.read_text())
-    return 0
-
-
-def cmd_new_predictor(args: argparse.Namespace) -> int:
-    from trajbench.plugin_template import write_template
-
-    written = write_template(args.name, args.out, force=args.force)
-    for path in written:
-        print(f"wrote {path}")
-    print(f"next: pip install -e {args.out} && trajbench list && pytest {args.out}/tests")
-    return 0
-
-
-def _add_run_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--dataset", default="synthetic")
-    p.add_argument("--root", help="dataset root (synthetic: generated under --workdir)")
-    p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE")
-    p.add_argument("--scale", default="smoke", choices=("smoke", "small", "paper"))
-    p.add_argument("--seeds", type=int, help="seeds per learned row (default: the table's)")
-    p.add_argument("--workdir", default="trajbench-work", help="runs, caches and data")
-    p.add_argument("--results", help="results folder (default: leaderboards/results)")
-    p.add_argument("--epochs", type=int, help="override the scale's epochs")
-    p.add_argument("--batch-size", type=int, help="override the scale's batch size")
-    p.add_argument("--train-scenes", type=int, help="override the synthetic train size")
-    p.add_argument("--val-scenes", type=int, help="override the synthetic val size")
-    p.add_argument("--no-progress", action="store_true")
-
-
 def register(sub: argparse._SubParsersAction) -> None:
-    """Add ``eval``, ``score``, ``ensemble`` and ``reproduce`` to the ``trajbench`` parser."""
+    """Add ``eval``, ``score`` and ``ensemble`` to the ``trajbench`` parser."""
     p = sub.add_parser("eval", help="predict a split into a prediction store and score it")
     p.add_argument("--run", help="a training run folder (trajbench train --out)")
-    p.add_argument("--checkpoint", default="best", help="best | last | a checkpoint path")
+    p.add_argument("--checkpoint", default=_DEFAULTS.checkpoint,
+                   help="best | last | a checkpoint path")
     p.add_argument("--predictor", help="a registry name (for predictors that need no training)")
     p.add_argument("--dataset")
     p.add_argument("--root", help="dataset root (default for --run: the run's own)")
-    p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
-    p.add_argument("--split", default="val")
+    add_option_argument(p)
+    add_set_argument(p)
+    p.add_argument("--split", default=_DEFAULTS.split)
     p.add_argument("--limit", type=int, help="only the first N scenarios of the split")
     p.add_argument("--out", required=True,
                    help="output folder: predictions.parquet and metrics.json")
     p.add_argument("--cache", help="feature cache root (default: beside the run / output)")
-    p.add_argument("--batch-size", type=int, default=16)
-    p.add_argument("--device", default="cpu")
+    p.add_argument("--batch-size", type=int, default=_DEFAULTS.batch_size)
+    p.add_argument("--device", default=_DEFAULTS.device)
     p.add_argument("--threads", type=int)
     p.add_argument("--no-progress", action="store_true")
-    p.set_defaults(func=cmd_eval)
+    p.set_defaults(func=cmd_eval, to_request=eval_request)
 
     p = sub.add_parser("score", help="metrics of a prediction store or a challenge submission "
                                      "against ground truth")
@@ -252,10 +165,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="--submission: score a file that covers only part of the split")
     p.add_argument("--dataset", required=True)
     p.add_argument("--root", required=True)
-    p.add_argument("--split", help="default: the store's split")
-    p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--split", help="default: the store's split (required with --submission)")
+    add_option_argument(p)
     p.add_argument("--protocol", choices=("av1", "av2", "av2_multi"),
-                   help="default: from the data format (av1, or av2 single-agent)")
+                   help="default: from the data format (av1, or av2 single-agent); for a "
+                        "submission av1 for .h5, av2_multi when a scenario has several tracks")
     p.add_argument("--json", help="also write the full result here")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_score)
@@ -268,37 +182,3 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--multi-world", action="store_true",
                    help="cluster whole AV2 worlds (all scored tracks jointly)")
     p.set_defaults(func=cmd_ensemble)
-
-    p = sub.add_parser(
-        "reproduce", help="train and evaluate every row of a paper table, write the table",
-        description="Runs every pending job of TABLE (resumable), then writes "
-                    "leaderboards/results/<table>-<dataset>-<scale>.md and .json. With no "
-                    "arguments: the ablation table on the synthetic default at smoke scale.")
-    p.add_argument("table", nargs="?", default="ablation")
-    p.add_argument("--list", action="store_true", help="list the tables and what each needs")
-    p.add_argument("--plan", action="store_true",
-                   help="print one shell command per pending run instead of running")
-    p.add_argument("--aggregate", action="store_true",
-                   help="only build the table from the runs that are finished")
-    _add_run_options(p)
-    p.set_defaults(func=cmd_reproduce)
-
-    p = sub.add_parser(
-        "compare", help="your predictors beside DGFNet and the baselines (same protocol)",
-        description="Trains and evaluates every predictor (resumable), then writes "
-                    "leaderboards/results/compare-<dataset>-<scale>.md and .json: accuracy, "
-                    "parameters, batch-1 latency, and breakdowns by difficulty.")
-    p.add_argument("--predictors", nargs="+", required=True, help="registry names")
-    p.add_argument("--no-defaults", action="store_true",
-                   help="do not add constant_velocity, lanegcn and dgfnet")
-    _add_run_options(p)
-    p.set_defaults(func=cmd_compare)
-
-    p = sub.add_parser("new-predictor", help="write a predictor plugin package to start from",
-                       description="Writes DIR/pyproject.toml (with the trajbench.predictors "
-                                   "entry point), DIR/NAME/__init__.py (config, model, loss), "
-                                   "DIR/tests/test_NAME.py and DIR/README.md.")
-    p.add_argument("name", help="registry name of the new predictor (e.g. my_predictor)")
-    p.add_argument("--out", required=True, help="folder to write the package into")
-    p.add_argument("--force", action="store_true", help="overwrite existing files")
-    p.set_defaults(func=cmd_new_predictor)

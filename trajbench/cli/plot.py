@@ -6,6 +6,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from trajbench.cli.options import adapter_options, store_path
+
 SCENE_HELP = """\
 One scenario of a dataset split with the predictions of one or more prediction stores side by
 side (city frame, one shared view window centred on the focal agent): drivable area, lanes,
@@ -21,18 +23,11 @@ example:
 """
 
 
-def _options(pairs: list[str]) -> dict:
-    from trajbench.cli import _parse_options
-
-    return _parse_options(pairs)
-
-
 def cmd_plot_scene(args: argparse.Namespace) -> int:
-    from trajbench.cli.evaluate import store_path
     from trajbench.evaluation.store import PredictionStore
     from trajbench.plots import load_scenario, oracle_store, plot_scene
     from trajbench.plots.scene import ScenarioNotFoundError
-    from trajbench.registry import DATASETS
+    from trajbench.registry import build_adapter
 
     stores, labels = [], []
     for given in args.predictions:
@@ -53,7 +48,7 @@ def cmd_plot_scene(args: argparse.Namespace) -> int:
     other = sorted({s.provenance.split for s in stores} - {split})
     if other:
         print(f"note: plotting split {split!r}; a store was made on split(s) {other}")
-    adapter = DATASETS.get(args.dataset).build(**_options(args.option))
+    adapter = build_adapter(args.dataset, adapter_options(args))
     scene = load_scenario(adapter, Path(args.root), split, args.scenario,
                           progress=not args.no_progress)
     if args.ground_truth:

@@ -1,10 +1,21 @@
-"""``trajbench train``: the subcommand (registered through ``trajbench.cli.COMMAND_MODULES``)."""
+"""``trajbench train``: argv ↔ `TrainRequest`, then `trajbench.engine.train`."""
 
 from __future__ import annotations
 
 import argparse
 import json
 import sys
+from pathlib import Path
+
+from trajbench.cli.options import (
+    add_option_argument,
+    add_set_argument,
+    format_assignments,
+    format_floats,
+    parse_assignments,
+    parse_floats,
+)
+from trajbench.engine.requests import MIRROR_MODES, VAL_SCHEDULES, TrainRequest
 
 TRAIN_EPILOG = """\
 examples:
@@ -18,41 +29,59 @@ val_best.json (per-scenario focal metrics), metrics.json and DONE. Re-running th
 resumes an interrupted run from last.pt and does nothing for a finished one.
 """
 
-
-def _parse_pairs(pairs: list[str]) -> dict[str, object]:
-    from trajbench.cli import _parse_options
-
-    return _parse_options(pairs)
+_DEFAULTS = TrainRequest(predictor="", dataset="", root=Path(), seed=0, out=Path())
 
 
-def _floats(text: str | None) -> list[float] | None:
-    if text is None:
-        return None
-    return [float(x) for x in text.split(",") if x.strip()]
+def train_request(args: argparse.Namespace) -> TrainRequest:
+    """The `TrainRequest` of parsed ``trajbench train`` arguments."""
+    return TrainRequest(
+        predictor=args.predictor, dataset=args.dataset, root=Path(args.root), seed=args.seed,
+        out=Path(args.out), options=parse_assignments(args.option, "--option"),
+        overrides=parse_assignments(args.set, "--set"), epochs=args.epochs,
+        batch_size=args.batch_size, lr_milestones=parse_floats(args.lr_milestones),
+        lr_values=parse_floats(args.lr_values),
+        mirror=None if args.mirror == "none" else args.mirror, val_schedule=args.val_schedule,
+        limit_train=args.limit_train, limit_val=args.limit_val,
+        workdir=Path(args.workdir) if args.workdir else None,
+        cache=Path(args.cache) if args.cache else None, device=args.device,
+        threads=args.threads, workers=args.workers, keep_milestones=not args.no_milestones,
+        force=args.force, progress=not args.no_progress)
+
+
+def train_argv(request: TrainRequest) -> list[str]:
+    """``trajbench train`` arguments of `request` (the inverse of `train_request`); options at
+    their defaults are left out."""
+    r, d = request, _DEFAULTS
+    argv = ["train", "--predictor", r.predictor, "--dataset", r.dataset, "--root", str(r.root),
+            "--seed", str(r.seed), "--out", str(r.out)]
+    argv += format_assignments("--option", r.options) + format_assignments("--set", r.overrides)
+    for flag, value, default in (("--epochs", r.epochs, d.epochs),
+                                 ("--batch-size", r.batch_size, d.batch_size),
+                                 ("--val-schedule", r.val_schedule, d.val_schedule),
+                                 ("--limit-train", r.limit_train, None),
+                                 ("--limit-val", r.limit_val, None),
+                                 ("--workdir", r.workdir, None), ("--cache", r.cache, None),
+                                 ("--device", r.device, d.device),
+                                 ("--threads", r.threads, None),
+                                 ("--workers", r.workers, d.workers)):
+        if value != default:
+            argv += [flag, str(value)]
+    if r.lr_milestones is not None:
+        argv += ["--lr-milestones", format_floats(r.lr_milestones)]
+    if r.lr_values is not None:
+        argv += ["--lr-values", format_floats(r.lr_values)]
+    if r.mirror != d.mirror:
+        argv += ["--mirror", r.mirror or "none"]
+    argv += [flag for flag, on in (("--no-milestones", not r.keep_milestones),
+                                   ("--force", r.force), ("--no-progress", not r.progress)) if on]
+    return argv
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from trajbench.engine.distributed import env_world, init_distributed, shutdown
-    from trajbench.engine.loop import train
-    from trajbench.engine.runs import make_spec
+    from trajbench.engine import train
 
-    _, world, _ = env_world()
-    spec = make_spec(
-        args.predictor, args.dataset, args.root, seed=args.seed,
-        options=_parse_pairs(args.option), overrides=_parse_pairs(args.set), epochs=args.epochs,
-        batch_size=args.batch_size, lr_milestones=_floats(args.lr_milestones),
-        lr_values=_floats(args.lr_values),
-        mirror=None if args.mirror == "none" else args.mirror, val_schedule=args.val_schedule,
-        limit_train=args.limit_train, limit_val=args.limit_val, world_size=world)
-    info = init_distributed(args.device)
-    try:
-        result = train(spec, args.out, workdir=args.workdir, cache_root=args.cache,
-                       threads=args.threads, progress=not args.no_progress,
-                       keep_milestones=not args.no_milestones, force=args.force,
-                       num_workers=args.workers, info=info)
-    finally:
-        shutdown(info)
-    if info.rank != 0:
+    result = train(train_request(args))
+    if not result.is_main:
         return 0
     m = result.metrics
     state = "already finished, nothing to do" if result.skipped else \
@@ -70,7 +99,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
-def register(subparsers) -> None:
+def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "train", help="train a predictor (reference recipe; resumable; torchrun for DDP)",
         formatter_class=argparse.RawDescriptionHelpFormatter, epilog=TRAIN_EPILOG,
@@ -82,34 +111,34 @@ def register(subparsers) -> None:
     p.add_argument("--predictor", required=True, help="registry name, e.g. dgfnet, lanegcn")
     p.add_argument("--dataset", required=True, help="registry name: av1, av2, synthetic, ...")
     p.add_argument("--root", required=True, help="dataset root with train/ and val/")
-    p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
-                   help="dataset adapter option, e.g. --option map_dir=DIR (AV1 maps)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="predictor config override, e.g. --set dropout=0 (JSON values)")
+    add_option_argument(p)
+    add_set_argument(p)
     p.add_argument("--seed", type=int, required=True, help="base seed (the reference uses 42)")
     p.add_argument("--out", required=True, metavar="RUN_DIR", help="run folder")
-    p.add_argument("--epochs", type=int, default=50)
-    p.add_argument("--batch-size", type=int, default=16,
+    p.add_argument("--epochs", type=int, default=_DEFAULTS.epochs)
+    p.add_argument("--batch-size", type=int, default=_DEFAULTS.batch_size,
                    help="global batch (per rank: batch / world size)")
     p.add_argument("--lr-milestones", default=None, metavar="E0,E1,...",
                    help="polyline LR milestones in epochs (default 0,5,35,40)")
     p.add_argument("--lr-values", default=None, metavar="V0,V1,...",
                    help="polyline LR values (default 5e-5,5e-4,3e-4,1e-4)")
-    p.add_argument("--mirror", choices=("fixed", "reference", "none"), default="fixed",
+    p.add_argument("--mirror", choices=(*MIRROR_MODES, "none"), default=_DEFAULTS.mirror,
                    help="mirror augmentation (default: fixed, the corrected version)")
-    p.add_argument("--val-schedule", choices=("auto", "every", "reference"), default="auto",
+    p.add_argument("--val-schedule", choices=VAL_SCHEDULES, default=_DEFAULTS.val_schedule,
                    help="every epoch; reference: every 2 epochs and every epoch from 25, best "
                         "from 25; auto: every for runs under 50 epochs, else reference")
     p.add_argument("--limit-train", type=int, default=None, help="first N train scenarios")
     p.add_argument("--limit-val", type=int, default=None, help="first N val scenarios")
     p.add_argument("--workdir", default=None, help="shared folder (default: RUN_DIR's parent)")
     p.add_argument("--cache", default=None, help="feature cache root (default: WORKDIR/cache)")
-    p.add_argument("--device", default="auto", help="auto (CUDA if available), cpu, cuda")
+    p.add_argument("--device", default=_DEFAULTS.device,
+                   help="auto (CUDA if available), cpu, cuda")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
-    p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes")
+    p.add_argument("--workers", type=int, default=_DEFAULTS.workers,
+                   help="DataLoader worker processes")
     p.add_argument("--no-milestones", action="store_true", help="no epoch_XXX.pt copies")
     p.add_argument("--force", action="store_true",
                    help="discard RUN_DIR if it holds a different run instead of refusing")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--json", action="store_true", help="also print metrics.json")
-    p.set_defaults(func=cmd_train)
+    p.set_defaults(func=cmd_train, to_request=train_request)

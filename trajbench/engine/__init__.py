@@ -1,8 +1,12 @@
-"""Training engine: run specs and folders (`runs`), data (`data`), schedules (`schedule`),
-the training loop (`loop`; its entry point is `trajbench.engine.train`), validation
-(`validate`), DDP helpers (`distributed`) and the ``trajbench train`` command (`commands`).
+"""Training and evaluation engine.
 
-The names below load lazily, so ``trajbench.cli.train`` (imported by every CLI call)
+The API is two functions on typed requests (`trajbench.engine.requests`):
+``train(TrainRequest)`` and ``evaluate(EvalRequest)`` (`trajbench.engine.api`). Below them: run
+specs and folders (`runs`), data preparation and batch orders (`data`), schedules
+(`schedule`), the training loop on a resolved `RunSpec` (`loop.train_run`), validation
+(`validate`), prediction into stores (`predict`) and DDP helpers (`distributed`).
+
+The names below load lazily, so importing the requests (as the CLI does for every command)
 does not pull in torch.
 """
 
@@ -12,9 +16,12 @@ import importlib
 from typing import Any
 
 _EXPORTS = {
-    "RunSpec": "runs", "find_run": "runs", "is_done": "runs", "load_model": "runs",
-    "make_spec": "runs", "run_hash": "runs", "PolylineLR": "schedule", "ValSchedule": "schedule",
-    "TrainResult": "loop", "train": "loop",
+    "TrainRequest": "requests", "EvalRequest": "requests",
+    "train": "api", "evaluate": "api", "resolve_train": "api",
+    "RunSpec": "runs", "RunInfo": "runs", "find_run": "runs", "is_done": "runs",
+    "load_model": "runs", "make_spec": "runs", "run_hash": "runs",
+    "PolylineLR": "schedule", "ValSchedule": "schedule",
+    "TrainResult": "loop", "train_run": "loop", "EvalResult": "predict",
 }
 
 __all__ = sorted(_EXPORTS)

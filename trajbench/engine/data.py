@@ -12,24 +12,17 @@ from __future__ import annotations
 import functools
 import hashlib
 import json
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import torch
 from torch.utils.data import DataLoader
 
+from trajbench.adapter import DatasetAdapter
 from trajbench.data.batch import SceneDataset, collate_scenes
+from trajbench.data.preprocess import PreprocessReport, preprocess
 from trajbench.features.config import FeatureConfig
-from trajbench.registry import DATASETS
-
-
-def build_adapter(name: str, options: dict[str, Any]):
-    """The dataset adapter ``name`` with adapter `options` (as ``trajbench preprocess``)."""
-    entry = DATASETS.get(name)
-    try:
-        return entry.build(**options) if entry.config is not None else entry.factory(**options)
-    except TypeError as exc:
-        raise ValueError(f"dataset {name!r}: bad --option ({exc})") from None
+from trajbench.io import stable_digest
 
 
 def split_files(adapter, root: str | Path, split: str, limit: int | None) -> list[Path]:
@@ -49,20 +42,41 @@ def data_fingerprint(adapter, root: str | Path, split: str, limit: int | None) -
         f = Path(f)
         rel = f.relative_to(root).as_posix() if f.is_relative_to(root) else f.name
         rows.append([rel, f.stat().st_size])
-    return hashlib.sha256(json.dumps(rows).encode()).hexdigest()[:16]
+    return stable_digest(rows)
 
 
-def prepare_split(adapter, dataset: str, root: str | Path, split: str, cache_root: Path,
-                  config: FeatureConfig, limit: int | None, progress: bool) -> Path:
-    """Preprocess (resumably) one split into ``cache_root``; returns the cache folder."""
-    from trajbench.data.preprocess import preprocess
+@dataclass(frozen=True)
+class PreparedSplit:
+    """A split preprocessed into the feature cache: its folder, layout and preprocess report."""
 
-    report = preprocess(adapter, root, split, cache_root, config=config, limit=limit,
+    cache_dir: Path
+    layout: str
+    report: PreprocessReport
+
+
+def prepare_split(adapter: DatasetAdapter, dataset: str, root: str | Path, split: str,
+                  cache_root: str | Path, *, config: FeatureConfig | None = None,
+                  limit: int | None = None, layout: str | None = None,
+                  progress: bool = True) -> PreparedSplit:
+    """Preprocess (resumably, shared by version hash) one split into ``cache_root``.
+
+    `config`: the feature config (default: the data layout's preset); `layout`: the layout the
+    predictor needs (a mismatch with the data's is refused). Raises ValueError when no scenario
+    of the split could be preprocessed; skipped scenarios are printed and kept in the report.
+    """
+    data_layout = adapter.data_format(Path(root), split)
+    if layout is not None and layout != data_layout:
+        raise ValueError(f"{root}/{split} holds {data_layout} data but the predictor needs "
+                         f"the {layout} layout")
+    report = preprocess(adapter, root, split, cache_root,
+                        config=config or FeatureConfig.for_dataset(data_layout), limit=limit,
                         progress=progress, dataset_name=dataset)
     if report.succeeded == 0:
         raise ValueError(f"split {split!r} under {root}: no scenario could be preprocessed\n"
                          + report.summary())
-    return Path(report.cache_dir)
+    if report.failed:
+        print(report.summary())
+    return PreparedSplit(Path(report.cache_dir), data_layout, report)
 
 
 def derive_seed(*parts: int | str) -> int:

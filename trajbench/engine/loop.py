@@ -1,6 +1,6 @@
 """The training loop: the reference recipe (section 4.2), resumable, single process or DDP.
 
-One call of `train` runs (or resumes, or skips) the run described by a `RunSpec` in ``RUN_DIR``
+One call of `train_run` runs (or resumes, or skips) the run described by a `RunSpec` in ``RUN_DIR``
 (layout and checkpoint format: `trajbench.engine.runs`). Per epoch ``e``:
 
 1. LR = polyline(e) on every Adam param group; torch / numpy / random reseeded from
@@ -21,7 +21,7 @@ import json
 import math
 import random
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -50,12 +50,14 @@ from trajbench.engine.schedule import PolylineLR, ValSchedule, milestone_epochs
 from trajbench.engine.validate import BEST_METRIC, ValResult, validate
 from trajbench.features.config import FeatureConfig
 from trajbench.io import atomic_write_text, remove_stale_temp_files
+from trajbench.registry import build_adapter
 
 
 @dataclass
 class TrainResult:
-    """What `train` did: ``skipped`` is True when the run was already finished; ``model`` is
-    the trained predictor after the last epoch (None when skipped)."""
+    """What `train_run` did: ``skipped`` is True when the run was already finished; ``model`` is
+    the trained predictor after the last epoch (None when skipped); ``is_main``: this process is
+    rank 0 (the others have empty ``metrics``)."""
 
     run_dir: Path
     run_id: str
@@ -63,6 +65,7 @@ class TrainResult:
     skipped: bool
     seconds: float
     model: torch.nn.Module | None = None
+    is_main: bool = True
 
 
 class RunLog:
@@ -131,22 +134,23 @@ def _prepare_data(spec: RunSpec, cache_root: Path, info: dist.DistInfo,
     """Rank 0 preprocesses train and val (resumable); the others wait and get the paths."""
     dirs = None
     if info.is_main:
-        adapter = D.build_adapter(spec.dataset, spec.options)
+        adapter = build_adapter(spec.dataset, spec.options)
         config = FeatureConfig.for_dataset(spec.layout)
         if config.to_dict() != spec.feature_config:
             raise ValueError("the feature config of this trajbench version differs from the "
                              "run's (config.json); start a new run")
         dirs = {split: str(D.prepare_split(adapter, spec.dataset, spec.root, split, cache_root,
-                                           config, limit, progress))
+                                           config=config, limit=limit,
+                                           progress=progress).cache_dir)
                 for split, limit in (("train", spec.limit_train), ("val", spec.limit_val))}
     dirs = dist.broadcast_object(info, dirs)
     return {k: Path(v) for k, v in dirs.items()}
 
 
-def _finish(run_dir: Path, spec: RunSpec, state: dict[str, Any], seconds: float) -> dict:
-    history = state["history"]
+def _finish(run_dir: Path, spec: RunSpec, state: TrainState, seconds: float) -> dict:
+    history = state.history
     final = next((h for h in reversed(history) if h.get("val")), None)
-    best = state["best"]
+    best = state.best
     metrics = {
         "run_id": run_hash(spec), "predictor": spec.predictor, "dataset": spec.dataset,
         "seed": spec.seed, "epochs": spec.epochs, "best_metric": BEST_METRIC,
@@ -161,10 +165,54 @@ def _finish(run_dir: Path, spec: RunSpec, state: dict[str, Any], seconds: float)
     return metrics
 
 
-def train(spec: RunSpec, run_dir: str | Path, *, workdir: str | Path | None = None,
-          cache_root: str | Path | None = None, device: str = "auto", threads: int | None = None,
-          progress: bool = True, keep_milestones: bool = True, force: bool = False,
-          num_workers: int = 0, info: dist.DistInfo | None = None) -> TrainResult:
+@dataclass
+class TrainState:
+    """What a run carries from epoch to epoch (and into its checkpoints)."""
+
+    epoch: int = 0
+    global_step: int = 0
+    best: dict[str, Any] = field(
+        default_factory=lambda: {"epoch": -1, "value": math.inf, "metrics": None})
+    history: list[dict[str, Any]] = field(default_factory=list)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"epoch": self.epoch, "global_step": self.global_step, "best": self.best,
+                "history": self.history}
+
+    @classmethod
+    def from_checkpoint(cls, ckpt: dict[str, Any]) -> TrainState:
+        return cls(int(ckpt["epoch"]), int(ckpt["global_step"]), ckpt["best"],
+                   list(ckpt["history"]))
+
+
+@dataclass
+class TrainContext:
+    """What every epoch of one run uses: the spec, the process, the model and its data."""
+
+    spec: RunSpec
+    run_id: str
+    run_dir: Path
+    info: dist.DistInfo
+    model: torch.nn.Module
+    ddp_model: torch.nn.Module
+    optimizer: torch.optim.Optimizer
+    lr_at: PolylineLR
+    train_set: SceneDataset
+    val_loader: Any
+    schedule: ValSchedule
+    with_rpe: bool
+    num_workers: int
+    log: RunLog
+    board: Any
+    show: bool
+    milestones: set[int]
+
+
+def train_run(spec: RunSpec, run_dir: str | Path, *, workdir: str | Path | None = None,
+              cache_root: str | Path | None = None, device: str = "auto",
+              threads: int | None = None, progress: bool = True, keep_milestones: bool = True,
+              force: bool = False, num_workers: int = 0,
+              info: dist.DistInfo | None = None) -> TrainResult:
     """Train (or resume, or skip when finished) the run `spec` in `run_dir`.
 
     Args:
@@ -184,39 +232,46 @@ def train(spec: RunSpec, run_dir: str | Path, *, workdir: str | Path | None = No
         if spec.world_size != info.world_size:
             raise ValueError(f"the spec is for {spec.world_size} processes, this run has "
                              f"{info.world_size}")
-        return _train(spec, run_dir, workdir, cache_root, threads, progress, keep_milestones,
-                      force, num_workers, info, t0)
+        if threads:
+            torch.set_num_threads(int(threads))
+        result = _train(spec, run_dir, Path(workdir) if workdir else run_dir.parent,
+                        Path(cache_root) if cache_root else None, threads, progress,
+                        keep_milestones, force, num_workers, info, t0)
+        result.is_main = info.is_main
+        return result
     finally:
         if own_group:
             dist.shutdown(info)
 
 
-def _train(spec: RunSpec, run_dir: Path, workdir, cache_root, threads, progress,
-           keep_milestones, force, num_workers, info: dist.DistInfo, t0: float) -> TrainResult:
-    run_id = run_hash(spec)
-    if threads:
-        torch.set_num_threads(int(threads))
+def _claim_run_dir(spec: RunSpec, run_dir: Path, force: bool, info: dist.DistInfo) -> None:
+    """Refuse (or with `force` clear) a run folder that holds another run."""
     existing = read_config(run_dir)
-    if existing is not None and existing.get("run_id") != run_id:
+    if existing is not None and existing.get("run_id") != run_hash(spec):
         if not force:
             check_run_dir(run_dir, spec)  # raises, on every rank
         if info.is_main:
             clear_run_dir(run_dir)
         dist.barrier(info)
+
+
+def _train(spec: RunSpec, run_dir: Path, workdir: Path, cache_root: Path | None,
+           threads: int | None, progress: bool, keep_milestones: bool, force: bool,
+           num_workers: int, info: dist.DistInfo, t0: float) -> TrainResult:
+    run_id = run_hash(spec)
+    _claim_run_dir(spec, run_dir, force, info)
     if is_done(run_dir):
         metrics = json.loads((run_dir / "metrics.json").read_text())
         return TrainResult(run_dir, run_id, metrics, True, time.perf_counter() - t0)
-    workdir = Path(workdir) if workdir else run_dir.parent
-    cache_root = Path(cache_root) if cache_root else workdir / "cache"
+    cache_root = cache_root or workdir / "cache"
     main = info.is_main
-    show = progress and main
     if main:
         run_dir.mkdir(parents=True, exist_ok=True)
         remove_stale_temp_files(run_dir)  # half-written checkpoints of a killed run
         write_config(run_dir, spec, {"workdir": str(workdir), "cache_root": str(cache_root),
                                      "device": str(info.device), "threads": threads,
                                      "num_workers": num_workers})
-    caches = _prepare_data(spec, cache_root, info, show)
+    caches = _prepare_data(spec, cache_root, info, progress and main)
 
     # model, optimizer, resume
     seed_everything(spec.seed)
@@ -225,9 +280,7 @@ def _train(spec: RunSpec, run_dir: Path, workdir, cache_root, threads, progress,
     opt = spec.optimizer
     optimizer = torch.optim.Adam(model.parameters(), lr=lr_at(0), betas=tuple(opt["betas"]),
                                  weight_decay=opt["weight_decay"])
-    state: dict[str, Any] = {"epoch": 0, "global_step": 0,
-                             "best": {"epoch": -1, "value": math.inf, "metrics": None},
-                             "history": []}
+    state = TrainState()
     last = run_dir / "last.pt"
     if last.is_file():
         ckpt = load_checkpoint(last)
@@ -235,79 +288,80 @@ def _train(spec: RunSpec, run_dir: Path, workdir, cache_root, threads, progress,
             raise ValueError(f"{last} belongs to run {ckpt.get('run_id')}, not {run_id}")
         model.load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])
-        state = {k: ckpt[k] for k in ("epoch", "global_step", "best", "history")}
+        state = TrainState.from_checkpoint(ckpt)
     log = RunLog(run_dir / "log.jsonl", main)
-    log.truncate(state["epoch"])
-    if state["epoch"] >= spec.epochs:  # killed after the last checkpoint, before DONE
+    log.truncate(state.epoch)
+    if state.epoch >= spec.epochs:  # killed after the last checkpoint, before DONE
         metrics = _finish(run_dir, spec, state, time.perf_counter() - t0) if main else {}
         dist.barrier(info)
         return TrainResult(run_dir, run_id, metrics, False, time.perf_counter() - t0, model)
 
-    ddp_model = dist.wrap_model(model, info)
     with_rpe = "rpe" in getattr(model, "consumes", ("rpe",))
     train_set = SceneDataset(caches["train"], mirror_mode=spec.mirror,
                              mirror_prob=spec.mirror_prob, seed=spec.seed)
     val_set = SceneDataset(caches["val"])
     per_rank = spec.batch_size // info.world_size
-    val_loader = D.loader(val_set, D.val_batches(len(val_set), per_rank, info.world_size,
-                                                 info.rank), with_rpe, num_workers)
-    schedule = ValSchedule(**{k: v for k, v in spec.val_schedule.items()})
-    milestones = milestone_epochs(spec.epochs) if keep_milestones else set()
-    board = _tensorboard(run_dir, main, state["global_step"])
+    ctx = TrainContext(
+        spec=spec, run_id=run_id, run_dir=run_dir, info=info, model=model,
+        ddp_model=dist.wrap_model(model, info), optimizer=optimizer, lr_at=lr_at,
+        train_set=train_set,
+        val_loader=D.loader(val_set, D.val_batches(len(val_set), per_rank, info.world_size,
+                                                   info.rank), with_rpe, num_workers),
+        schedule=ValSchedule(**dict(spec.val_schedule.items())), with_rpe=with_rpe,
+        num_workers=num_workers, log=log, board=_tensorboard(run_dir, main, state.global_step),
+        show=progress and main,
+        milestones=milestone_epochs(spec.epochs) if keep_milestones else set())
     try:
-        for epoch in range(state["epoch"], spec.epochs):
-            summary = _run_epoch(epoch, spec, ddp_model, model, optimizer, lr_at, train_set,
-                                 val_loader, schedule, info, with_rpe, num_workers, state, log,
-                                 board, show)
+        for epoch in range(state.epoch, spec.epochs):
+            summary = _run_epoch(ctx, state, epoch)
             if main:
-                _checkpoint(run_dir, run_id, spec, model, optimizer, state, summary, milestones)
+                _checkpoint(ctx, state, summary)
             dist.barrier(info)
     finally:
         log.close()
-        if board is not None:
-            board.close()
+        if ctx.board is not None:
+            ctx.board.close()
     metrics = _finish(run_dir, spec, state, time.perf_counter() - t0) if main else {}
     dist.barrier(info)
     return TrainResult(run_dir, run_id, metrics, False, time.perf_counter() - t0, model.eval())
 
 
-def _run_epoch(epoch, spec, ddp_model, model, optimizer, lr_at, train_set, val_loader,
-               schedule: ValSchedule, info, with_rpe, num_workers, state, log: RunLog, board,
-               show) -> dict[str, Any]:
+def _run_epoch(ctx: TrainContext, state: TrainState, epoch: int) -> dict[str, Any]:
     """One epoch of training (+ validation when scheduled); updates `state` in place."""
+    spec, info = ctx.spec, ctx.info
     t_epoch = time.perf_counter()
-    lr = lr_at(epoch)
-    for group in optimizer.param_groups:
+    lr = ctx.lr_at(epoch)
+    for group in ctx.optimizer.param_groups:
         group["lr"] = lr
     seed_everything(D.derive_seed("epoch", spec.seed, info.rank, epoch))
-    train_set.set_epoch(epoch)
-    batches = D.epoch_batches(len(train_set), spec.batch_size, spec.seed, epoch,
+    ctx.train_set.set_epoch(epoch)
+    batches = D.epoch_batches(len(ctx.train_set), spec.batch_size, spec.seed, epoch,
                               info.world_size, info.rank)
-    ddp_model.train()
+    ctx.ddp_model.train()
     sums: dict[str, float] = {}
-    bar = tqdm(D.loader(train_set, batches, with_rpe, num_workers), total=len(batches),
-               desc=f"epoch {epoch + 1}/{spec.epochs}", disable=not show)
+    bar = tqdm(D.loader(ctx.train_set, batches, ctx.with_rpe, ctx.num_workers),
+               total=len(batches), desc=f"epoch {epoch + 1}/{spec.epochs}", disable=not ctx.show)
     for batch in bar:
         batch = _batch_to(batch, info.device)
-        losses = model.loss(ddp_model(batch), batch)
-        optimizer.zero_grad(set_to_none=True)
+        losses = ctx.model.loss(ctx.ddp_model(batch), batch)  # type: ignore[operator]
+        ctx.optimizer.zero_grad(set_to_none=True)
         losses["loss"].backward()
-        optimizer.step()
+        ctx.optimizer.step()
         names = sorted(losses)
         values = dist.mean_over_ranks(info, torch.stack(
             [torch.as_tensor(losses[k]).detach().double().reshape(()) for k in names]))
         terms = dict(zip(names, values.cpu().tolist(), strict=True))
         if not math.isfinite(terms["loss"]):
             raise FloatingPointError(f"non-finite loss {terms['loss']} at epoch {epoch}, step "
-                                     f"{state['global_step']}")
+                                     f"{state.global_step}")
         for k, v in terms.items():
             sums[k] = sums.get(k, 0.0) + v
-        log.write({"kind": "step", "epoch": epoch, "step": state["global_step"], "lr": lr,
-                   **terms})
-        if board is not None:
+        ctx.log.write({"kind": "step", "epoch": epoch, "step": state.global_step, "lr": lr,
+                       **terms})
+        if ctx.board is not None:
             for k, v in terms.items():
-                board.add_scalar(f"train/{k}", v, state["global_step"])
-        state["global_step"] += 1
+                ctx.board.add_scalar(f"train/{k}", v, state.global_step)
+        state.global_step += 1
         bar.set_postfix(loss=f"{terms['loss']:.3f}")
     bar.close()
     n_steps = max(len(batches), 1)
@@ -315,39 +369,40 @@ def _run_epoch(epoch, spec, ddp_model, model, optimizer, lr_at, train_set, val_l
                                "train_loss": sums.get("loss", math.nan) / n_steps,
                                "train": {k: v / n_steps for k, v in sums.items()}}
     val: ValResult | None = None
-    if schedule.validates(epoch, spec.epochs):
-        val = validate(model, val_loader, info, show, desc=f"val {epoch + 1}")
+    if ctx.schedule.validates(epoch, spec.epochs):
+        val = validate(ctx.model, ctx.val_loader, info, ctx.show, desc=f"val {epoch + 1}")
         summary["val"] = val.metrics
         value = val.metrics.get(BEST_METRIC, math.nan)
-        best = state["best"]
+        best = state.best
         better = math.isfinite(value) and (not math.isfinite(best["value"])
                                            or value < best["value"])
-        if schedule.eligible(epoch, spec.epochs) and (best["epoch"] < 0 or better):
-            state["best"] = {"epoch": epoch, "value": float(value), "metrics": val.metrics}
+        if ctx.schedule.eligible(epoch, spec.epochs) and (best["epoch"] < 0 or better):
+            state.best = {"epoch": epoch, "value": float(value), "metrics": val.metrics}
             summary["new_best"] = True
-        if board is not None:
+        if ctx.board is not None:
             for k, v in val.metrics.items():
-                board.add_scalar(f"val/{k}", v, epoch)
-    summary["best_epoch"] = state["best"]["epoch"]
+                ctx.board.add_scalar(f"val/{k}", v, epoch)
+    summary["best_epoch"] = state.best["epoch"]
     summary["seconds"] = time.perf_counter() - t_epoch
     summary["val_scenarios"] = val.scenarios if (val is not None and info.is_main) else None
-    log.write({"kind": "epoch", **{k: v for k, v in summary.items() if k != "val_scenarios"}})
-    state["epoch"] = epoch + 1
+    ctx.log.write({"kind": "epoch", **{k: v for k, v in summary.items()
+                                       if k != "val_scenarios"}})
+    state.epoch = epoch + 1
     return summary
 
 
-def _checkpoint(run_dir: Path, run_id: str, spec: RunSpec, model, optimizer, state, summary,
-                milestones: set[int]) -> None:
+def _checkpoint(ctx: TrainContext, state: TrainState, summary: dict[str, Any]) -> None:
     """Rank 0: val files, ``best.pt`` (if improved), ``last.pt``, milestone copy; all atomic."""
+    run_dir, spec = ctx.run_dir, ctx.spec
     scenarios = summary.pop("val_scenarios", None)
-    state["history"].append(summary)
+    state.history.append(summary)
     ckpt = {
-        "format": CHECKPOINT_FORMAT, "run_id": run_id, "predictor": spec.predictor,
-        "predictor_config": spec.predictor_config, "epoch": state["epoch"],
-        "global_step": state["global_step"], "lr": summary["lr"],
-        "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
-        "optimizer": optimizer.state_dict(), "best": state["best"],
-        "history": state["history"], "world_size": spec.world_size, "rng": _rng_record(),
+        "format": CHECKPOINT_FORMAT, "run_id": ctx.run_id, "predictor": spec.predictor,
+        "predictor_config": spec.predictor_config, "epoch": state.epoch,
+        "global_step": state.global_step, "lr": summary["lr"],
+        "model": {k: v.detach().cpu() for k, v in ctx.model.state_dict().items()},
+        "optimizer": ctx.optimizer.state_dict(), "best": state.best,
+        "history": state.history, "world_size": spec.world_size, "rng": _rng_record(),
     }
     if scenarios is not None:
         text = json.dumps(scenarios)
@@ -357,5 +412,5 @@ def _checkpoint(run_dir: Path, run_id: str, spec: RunSpec, model, optimizer, sta
     if summary.get("new_best"):
         save_checkpoint(run_dir / "best.pt", ckpt)
     save_checkpoint(run_dir / "last.pt", ckpt)
-    if state["epoch"] in milestones:
-        copy_durable(run_dir / "last.pt", run_dir / f"epoch_{state['epoch']:03d}.pt")
+    if state.epoch in ctx.milestones:
+        copy_durable(run_dir / "last.pt", run_dir / f"epoch_{state.epoch:03d}.pt")

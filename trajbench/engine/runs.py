@@ -33,7 +33,6 @@ Checkpoint format (`CHECKPOINT_FORMAT`; ``torch.save`` of a dict of tensors and 
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import shutil
 from dataclasses import dataclass, field
@@ -42,7 +41,7 @@ from typing import Any
 
 import torch
 
-from trajbench.io import atomic_write_text, durable_replace, temp_path
+from trajbench.io import atomic_write_text, durable_replace, stable_digest, temp_path
 from trajbench.registry import PREDICTORS
 
 SPEC_FORMAT = "trajbench-run/1"
@@ -94,22 +93,23 @@ class RunSpec:
         return cls(**{k: v for k, v in data.items() if k in names})
 
 
-def _canonical(spec: RunSpec) -> str:
+def hashed_fields(spec: RunSpec) -> dict[str, Any]:
+    """The part of `spec` that determines the result (without root and path-valued options)."""
     data = spec.to_dict()
     for key in HASH_EXCLUDES:
         data.pop(key, None)
     data["options"] = {k: v for k, v in data["options"].items() if k not in PATH_OPTIONS}
-    return json.dumps(data, sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return data
 
 
 def run_hash(spec: RunSpec) -> str:
-    """The run id: 16 hex digits of the SHA-256 of the canonical spec JSON (module docstring)."""
-    return hashlib.sha256(_canonical(spec).encode()).hexdigest()[:16]
+    """The run id: `stable_digest` (16 hex digits) of `hashed_fields` (module docstring)."""
+    return stable_digest(hashed_fields(spec))
 
 
 def spec_diff(a: RunSpec, b: RunSpec) -> list[str]:
     """Names of the hashed fields where two specs differ."""
-    da, db = json.loads(_canonical(a)), json.loads(_canonical(b))
+    da, db = (json.loads(json.dumps(hashed_fields(s))) for s in (a, b))  # tuples → lists
     return sorted(k for k in set(da) | set(db) if da.get(k) != db.get(k))
 
 
@@ -233,33 +233,52 @@ def checkpoint_path(run_dir: str | Path, checkpoint: str | Path = "best") -> Pat
     return Path(checkpoint)
 
 
-def load_model(run_dir: str | Path, checkpoint: str | Path = "best",
-               device: str | torch.device = "cpu") -> tuple[Any, dict[str, Any]]:
-    """The trained predictor of ``RUN_DIR`` (eval mode) and the run info.
+@dataclass(frozen=True)
+class RunInfo:
+    """What `load_model` read besides the weights: the run, its spec and the checkpoint.
 
-    `checkpoint`: ``"best"``, ``"last"`` or a checkpoint path. The info holds ``run_id``,
-    ``spec`` (dict), ``checkpoint`` (path), ``epoch`` (completed epochs), ``best`` and
-    ``metrics`` (``metrics.json`` if the run finished, else None).
+    ``epoch``: epochs completed at the checkpoint; ``best``: the checkpoint's best-epoch record;
+    ``metrics``: the run's ``metrics.json`` (training summary) when the run finished, else None.
+    """
+
+    run_id: str
+    run_dir: Path
+    spec: RunSpec
+    checkpoint: Path
+    epoch: int
+    best: dict[str, Any] | None
+    metrics: dict[str, Any] | None
+
+
+def load_model(run_dir: str | Path, checkpoint: str | Path = "best",
+               device: str | torch.device = "cpu") -> tuple[torch.nn.Module, RunInfo]:
+    """The trained predictor of ``RUN_DIR`` (eval mode) and its `RunInfo`.
+
+    `checkpoint`: ``"best"``, ``"last"`` or a checkpoint path. A folder written by an older
+    trajbench loads when its spec has the fields of this version's `RunSpec`; otherwise it is
+    refused with a message naming the folder.
     """
     run_dir = Path(run_dir)
     config = read_config(run_dir)
     if config is None:
         raise FileNotFoundError(f"{run_dir}: no config.json (not a trajbench run folder)")
+    try:
+        spec = RunSpec.from_dict(config["spec"])
+        run_id = str(config["run_id"])
+    except (KeyError, TypeError) as exc:
+        raise ValueError(f"{run_dir}/config.json: not a run spec this trajbench can read "
+                         f"({exc}); re-train the run") from None
     path = checkpoint_path(run_dir, checkpoint)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: checkpoint not found")
     state = load_checkpoint(path)
-    spec = config["spec"]
-    model = build_predictor(spec["predictor"], spec["predictor_config"])
+    model = build_predictor(spec.predictor, spec.predictor_config)
     model.load_state_dict(state["model"])
     model.to(device).eval()
     metrics_path = run_dir / "metrics.json"
-    info = {
-        "run_id": config["run_id"], "spec": spec, "checkpoint": str(path),
-        "epoch": state["epoch"], "best": state.get("best"),
-        "metrics": json.loads(metrics_path.read_text()) if metrics_path.is_file() else None,
-    }
-    return model, info
+    metrics = json.loads(metrics_path.read_text()) if metrics_path.is_file() else None
+    return model, RunInfo(run_id, run_dir, spec, path, int(state["epoch"]), state.get("best"),
+                          metrics)
 
 
 # ---- resolving a spec -----------------------------------------------------------------------
@@ -277,7 +296,7 @@ def make_spec(predictor: str, dataset: str, root: str | Path, *, seed: int,
     differs from the data's, an unknown config key, or a batch not divisible by the world size.
     Writes nothing.
     """
-    from trajbench.engine.data import build_adapter, data_fingerprint
+    from trajbench.engine.data import data_fingerprint
     from trajbench.engine.schedule import (
         REFERENCE_MILESTONES,
         REFERENCE_VALUES,
@@ -285,6 +304,7 @@ def make_spec(predictor: str, dataset: str, root: str | Path, *, seed: int,
         ValSchedule,
     )
     from trajbench.features.config import FeatureConfig
+    from trajbench.registry import build_adapter
 
     entry = PREDICTORS.get(predictor)
     try:

@@ -8,7 +8,6 @@ to load are listed (file + reason) and skipped; a broken set-up (`DatasetConfigE
 
 from __future__ import annotations
 
-import re
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -142,13 +141,9 @@ def _empty_ground_truth(future_steps: int, observed_steps: int) -> GroundTruth:
                        np.zeros((0, observed_steps), bool))
 
 
-def _path_tokens(path: Path) -> set[str]:
-    return set(re.split(r"[^0-9A-Za-z-]+", str(path))) | {path.stem}
-
-
 def _load_scenes(adapter: DatasetAdapter, files: Sequence[Path], split: str, tracks: str,
                  wanted: set[str] | None, progress: bool, parts: list[GroundTruth],
-                 failures: list[dict[str, str]], seen: set[str]) -> None:
+                 failures: list[dict[str, str]]) -> None:
     """Load `files`, appending their ground truth to `parts` and their failures to `failures`."""
     for path in tqdm(files, disable=not progress, unit="scene", desc=f"ground truth {split}"):
         try:
@@ -165,7 +160,6 @@ def _load_scenes(adapter: DatasetAdapter, files: Sequence[Path], split: str, tra
         sid = scene.meta.scenario_id
         if wanted is not None and sid not in wanted:
             continue
-        seen.add(sid)
         parts.append(scene_ground_truth(scene, tracks))
 
 
@@ -181,8 +175,10 @@ def load_ground_truth(
 
     Args:
         adapter: the dataset adapter that reads `root`.
-        scenario_ids: only these scenarios (default: all). Files whose path names an id are
-            read first; the others only if some ids are still missing afterwards.
+        scenario_ids: only these scenarios (default: all): only the files whose
+            ``adapter.scenario_id`` is one of them are read (every file when the adapter keeps
+            the default `scenario_id`, which loads the scene). An id no file holds is left out
+            of the result.
         tracks: ``"focal"``, ``"scored"`` (FOCAL and SCORED) or ``"all"``.
 
     Returns:
@@ -195,16 +191,10 @@ def load_ground_truth(
     wanted = None if scenario_ids is None else {str(s) for s in scenario_ids}
     parts: list[GroundTruth] = []
     failures: list[dict[str, str]] = []
-    seen: set[str] = set()
-    if wanted is None:
-        _load_scenes(adapter, files, split, tracks, None, progress, parts, failures, seen)
-    else:
-        named = [f for f in files if _path_tokens(Path(f)) & wanted]
-        _load_scenes(adapter, named, split, tracks, wanted, progress, parts, failures, seen)
-        if wanted - seen:
-            rest = [f for f in files if not _path_tokens(Path(f)) & wanted]
-            _load_scenes(adapter, rest, split, tracks, wanted - seen, progress, parts, failures,
-                         seen)
+    if wanted is not None and type(adapter).scenario_id is not DatasetAdapter.scenario_id:
+        # the adapter names a file's scenario without loading it: read only the wanted files
+        files = [f for f in files if adapter.scenario_id(Path(f), split) in wanted]
+    _load_scenes(adapter, files, split, tracks, wanted, progress, parts, failures)
     if not parts:
         return _empty_ground_truth(adapter.future_steps, adapter.observed_steps), failures
     steps = {p.num_steps for p in parts}

@@ -22,8 +22,12 @@ from collections.abc import Sequence
 import numpy as np
 from tabulate import tabulate
 
-from trajbench.experiments.reproduce import ReproduceSetup, _aligned, _job_metrics, reproduce
-from trajbench.experiments.specs import Job, Row, TableSpec
+from trajbench.evaluation.results import EvalMetrics
+from trajbench.experiments.jobs import Job
+from trajbench.experiments.kinds import AggregateContext
+from trajbench.experiments.launchers import Launcher
+from trajbench.experiments.reproduce import ReproduceSetup, reproduce
+from trajbench.experiments.specs import Row, TableSpec
 from trajbench.experiments.tables import TableResult
 
 #: rows every comparison gets unless ``--no-defaults``
@@ -50,21 +54,22 @@ def compare_spec(predictors: Sequence[str], with_defaults: bool = True) -> Table
     )
 
 
-def breakdowns(spec: TableSpec, jobs: list[Job], result: TableResult) -> None:
+def breakdowns(ctx: AggregateContext, result: TableResult) -> None:
     """Add the by-difficulty and hardest-scenes sections (Markdown and JSON) to `result`."""
-    by_row = {row.label: [j for j in jobs if j.serves(row) and _job_metrics(j)]
-              for row in spec.rows}
+    by_row = {row.label: _finished_metrics(ctx, row) for row in ctx.spec.rows}
     by_row = {label: done for label, done in by_row.items() if done}
     if not by_row:
         return
     result.extra["by_difficulty"] = _by_difficulty(by_row)
     result.extra["hardest_by_cv_error"] = _hardest(by_row)
     bins = sorted({b for row in result.extra["by_difficulty"].values() for b in row})
+    counts = next(iter(by_row.values()))[0].breakdown("difficulty")
     table = [[label] + [_cell(row.get(b)) for b in bins]
              for label, row in result.extra["by_difficulty"].items()]
     result.sections.append(
         "## minFDE6 by difficulty (constant-velocity error of the focal agent, m)\n\n"
-        + tabulate(table, headers=["predictor"] + [f"{b} (n={_count(by_row, b)})" for b in bins],
+        + tabulate(table, headers=["predictor"] + [f"{b} (n={int(counts[b]['n'])})"
+                                                   for b in bins],
                    tablefmt="github", disable_numparse=True)
     )
     hard = result.extra["hardest_by_cv_error"]
@@ -78,71 +83,70 @@ def breakdowns(spec: TableSpec, jobs: list[Job], result: TableResult) -> None:
     )
 
 
+def _finished_metrics(ctx: AggregateContext, row: Row) -> list[EvalMetrics]:
+    return [m for m in (j.metrics() for j in ctx.finished(row)) if m is not None]
+
+
 def _cell(value: float | None) -> str:
     return "-" if value is None else f"{value:.3f}"
 
 
-def _count(by_row: dict[str, list[Job]], label: str) -> int:
-    job = next(iter(by_row.values()))[0]
-    metrics = _job_metrics(job)
-    return int(metrics[metrics["protocol"]]["breakdowns"]["difficulty"][label]["n"])
-
-
-def _by_difficulty(by_row: dict[str, list[Job]]) -> dict[str, dict[str, float]]:
+def _by_difficulty(by_row: dict[str, list[EvalMetrics]]) -> dict[str, dict[str, float]]:
     out: dict[str, dict[str, float]] = {}
     for label, done in by_row.items():
         cells: dict[str, list[float]] = {}
-        for job in done:
-            metrics = _job_metrics(job)
-            bins = metrics[metrics["protocol"]]["breakdowns"]["difficulty"]
-            for bin_label, stats in bins.items():
+        for metrics in done:
+            for bin_label, stats in metrics.breakdown("difficulty").items():
                 cells.setdefault(bin_label, []).append(float(stats["min_fde_k6"]))
         out[label] = {b: float(np.mean(v)) for b, v in cells.items()}
     return out
 
 
-def _hardest(by_row: dict[str, list[Job]]) -> dict:
+def _hardest(by_row: dict[str, list[EvalMetrics]]) -> dict:
     from trajbench.metrics.hardest import hardest_subsets
 
     first = next(iter(by_row.values()))[0]
-    metrics = _job_metrics(first)
-    per = metrics[metrics["protocol"]]["per_scenario"]
-    ids = np.sort(np.asarray(per["scenario_ids"]))
-    cv_error = _aligned(first, ids, "cv_fde")
-    subsets = hardest_subsets(cv_error, ids, PERCENTS)
+    ids = np.sort(first.per_scenario("min_fde_k6")[0])
+    cv_error = first.aligned(ids, "cv_fde")
+    subsets = hardest_subsets(cv_error, ids.tolist(), PERCENTS)
     sizes = {"all": len(ids), **{f"top {p}%": len(idx) for p, idx in subsets.items()}}
     rows = {}
     for label, done in by_row.items():
-        values = np.mean([_aligned(j, ids) for j in done], axis=0)
+        values = np.mean([m.aligned(ids) for m in done], axis=0)
         mean = {"all": float(values.mean())}
         mean.update({f"top {p}%": float(values[idx.numpy()].mean()) for p, idx in subsets.items()})
         rows[label] = {"mean": mean}
     return {"ranked_by": "cv_fde", "sizes": sizes, "rows": rows}
 
 
-def scene_plots(spec: TableSpec, jobs: list[Job], source, result: TableResult,
-                setup: ReproduceSetup, n_scenes: int = 2) -> None:
+def scene_plots(ctx: AggregateContext, result: TableResult, setup: ReproduceSetup,
+                n_scenes: int = 2) -> None:
     """Plot the `n_scenes` hardest scenes (by constant-velocity error) with every finished row's
     predictions side by side; adds the figure links to the Markdown."""
     from trajbench.evaluation.store import PredictionStore
     from trajbench.plots import load_scenario, plot_scene
-    from trajbench.registry import DATASETS
+    from trajbench.registry import build_adapter
 
-    done = [(row.label, next(j for j in jobs if j.serves(row))) for row in spec.rows]
-    done = [(label, job) for label, job in done if _job_metrics(job)]
+    done: list[tuple[str, Job]] = []
+    for row in ctx.spec.rows:
+        finished = ctx.finished(row)
+        if finished:
+            done.append((row.label, finished[0]))
     hard = result.extra.get("hardest_by_cv_error")
     if not done or not hard:
         return
-    metrics = _job_metrics(done[0][1])
-    per = metrics[metrics["protocol"]]["per_scenario"]
-    order = np.argsort(-np.asarray(per["cv_fde"], dtype=np.float64), kind="stable")
-    ids = [str(per["scenario_ids"][i]) for i in order[:n_scenes]]
+    first = done[0][1].metrics()
+    assert first is not None  # finished jobs have metrics
+    scenario_ids, cv_error = first.per_scenario("cv_fde")
+    order = np.argsort(-cv_error, kind="stable")
+    ids = [str(scenario_ids[i]) for i in order[:n_scenes]]
     stores = [PredictionStore.read(job.store) for _, job in done]
-    adapter = DATASETS.get(source.dataset).build(**source.options)
-    stem = f"{spec.name}-{setup.dataset}-{setup.scale.name}"
+    adapter = build_adapter(ctx.source.dataset, ctx.source.options)
+    stem = setup.stem(ctx.spec.name)
     links = []
     for i, scenario in enumerate(ids):
-        scene = load_scenario(adapter, source.root, spec.split, scenario, progress=False)
+        scene = load_scenario(adapter, ctx.source.root, ctx.spec.split, scenario,
+                              progress=False)
         out = plot_scene(scene, stores, setup.results_dir / f"{stem}-scene-{i}.png",
                          labels=[label for label, _ in done], tracks="focal")
         links.append(f"![{scenario}]({out.name})")
@@ -151,12 +155,14 @@ def scene_plots(spec: TableSpec, jobs: list[Job], source, result: TableResult,
                            "error)\n\n" + "\n\n".join(links))
 
 
-def compare(predictors: Sequence[str], setup: ReproduceSetup, with_defaults: bool = True):
+def compare(predictors: Sequence[str], setup: ReproduceSetup, with_defaults: bool = True,
+            launcher: Launcher | None = None, aggregate_only: bool = False):
     """Train and evaluate every pending row, write the comparison; returns (result, md, json)."""
     spec = compare_spec(predictors, with_defaults)
 
-    def finish(spec, jobs, source, result):
-        breakdowns(spec, jobs, result)
-        scene_plots(spec, jobs, source, result, setup)
+    def finish(ctx: AggregateContext, result: TableResult) -> None:
+        breakdowns(ctx, result)
+        scene_plots(ctx, result, setup)
 
-    return reproduce(spec, setup, finish=finish)
+    return reproduce(spec, setup, aggregate_only=aggregate_only, finish=finish,
+                     launcher=launcher)

@@ -51,7 +51,9 @@ class RowResult:
     values: dict[str, list[float]] = field(default_factory=dict)
     published: dict[str, float] = field(default_factory=dict)
     published_source: str | None = None
-    status: str = "done"  # "done" | "pending" | "failed: <reason>"
+    status: str = "done"  # "done" | "pending ..." | "failed: <reason> (traceback: <file>)"
+    #: the traceback of a failed job (JSON only; the Markdown shows `status`)
+    error: str | None = None
     #: trained rows: validation minFDE6 after the first and the last epoch (mean over seeds)
     learning: tuple[float, float] | None = None
 

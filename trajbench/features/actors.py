@@ -41,7 +41,7 @@ from trajbench.features.frames import (
     to_agent_frames,
 )
 from trajbench.geometry import rotation_matrix, to_frame, wrap_angle
-from trajbench.scene import ObjectType, Scene, TrackCategory
+from trajbench.scene import ObjectType, Scene, SceneError, TrackCategory
 
 #: SIMPL's 7-way object-type classes.
 TYPE_INDEX = {
@@ -98,7 +98,7 @@ def select_actors(scene: Scene, config: FeatureConfig) -> np.ndarray:
     rest = [i for i in range(len(tracks)) if i not in head]
     if config.layout == "av2":
         rank = {TrackCategory.SCORED: 0, TrackCategory.UNSCORED: 1, TrackCategory.FRAGMENT: 2}
-        rest.sort(key=lambda i: rank.get(TrackCategory(cats[i]), 3))
+        rest.sort(key=lambda i: rank.get(TrackCategory(int(cats[i])), 3))
     else:  # the reference walks np.unique(TRACK_ID): sorted track ids
         rest.sort(key=lambda i: tracks.ids[i])
     order = np.array(head + rest, dtype=np.int64)
@@ -150,15 +150,18 @@ def actor_primitives(
     valid = tracks.valid[selected]
     pos_sc = to_frame(nearest_neighbour_pad(tracks.positions[selected], valid), frame.origin,
                       frame.rot)  # [A, T, 2]
-    has_heading = config.layout == "av2" and tracks.headings is not None
-    if has_heading:
-        head_sc = nearest_neighbour_pad(tracks.headings[selected], valid) - frame.theta
+    headings = tracks.headings if config.layout == "av2" else None
+    if headings is not None:
+        head_sc = nearest_neighbour_pad(headings[selected], valid) - frame.theta
         thetas = head_sc[:, t_o]
     else:
         thetas = displacement_heading(pos_sc, t_o)
     ctrs, _, rots = agent_frames(pos_sc, thetas, t_o)
     out: dict[str, np.ndarray] = {}
-    if has_heading:
+    if headings is not None:
+        if tracks.velocities is None:
+            raise SceneError(scene.meta.source or scene.meta.scenario_id,
+                             "the tracks have headings but no velocities")
         vel = np.where(valid[:, :t_obs, None], tracks.velocities[selected, :t_obs], 0.0)
         out["agents/heading"] = (head_sc - thetas[:, None]).astype(np.float32)
         out["agents/velocity"] = rotate_vectors(vel @ frame.rot, rots).astype(np.float32)
@@ -176,8 +179,11 @@ def actor_primitives(
     return out
 
 
-def _scene_frame(arrays: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Scene-frame positions ``[A, T, 2]``, headings and velocities from local primitives."""
+def _scene_frame(
+    arrays: dict[str, np.ndarray],
+) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """Scene-frame positions ``[A, T, 2]``, headings ``[A, T]`` and velocities ``[A, T_o, 2]``
+    from local primitives (both None without ``agents/heading``)."""
     theta = arrays["agents/theta"].astype(np.float64)
     rots = rotation_matrix(theta)
     rots_t = np.swapaxes(rots, -1, -2)
@@ -232,6 +238,8 @@ def assemble_actors(
     else:
         type_bits = np.eye(NUM_TYPES)[types][:, None] * flag[:, :t_obs, None]
         if "agents/heading" in ac:
+            if sc_head is None or sc_vel is None:
+                raise ValueError("agent-centric primitives have headings, scene-centric not")
             head_local = ac["agents/heading"].astype(np.float64)
             vel_local = ac["agents/velocity"].astype(np.float64)
             out["agents/future_heading"] = wrap_angle(head_local[:, t_obs:])

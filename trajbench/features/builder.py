@@ -45,10 +45,6 @@ class SceneFeatures:
     def num_agents(self) -> int:
         return len(self.arrays["agents/ctrs"])
 
-    @property
-    def num_lanes(self) -> int:
-        return len(self.arrays["lanes/ctrs"])
-
 
 def assemble(
     ac: dict[str, np.ndarray], config: FeatureConfig, sc: dict[str, np.ndarray] | None = None

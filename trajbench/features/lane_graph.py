@@ -46,13 +46,14 @@ def _successor_edges(lanes: tuple[LaneSegment, ...], lane_index: np.ndarray,
                        (base[:, None] + np.arange(1, n)).ravel()], -1)
     same_lane = lane_index[1:] == lane_index[:-1]
     chain = np.stack([base[:-1][same_lane] + n - 1, base[1:][same_lane]], -1)
-    first_seg, last_seg = {}, {}
+    first_seg: dict[int, int] = {}
+    last_seg: dict[int, int] = {}
     for idx, (lane, seg) in enumerate(zip(lane_index.tolist(), segment.tolist(), strict=True)):
         if seg == 0:
             first_seg[lane] = idx
         last_seg[lane] = idx
     pos = {lane.id: i for i, lane in enumerate(lanes)}
-    pairs = set()
+    pairs: set[tuple[int, int]] = set()
     for i, lane in enumerate(lanes):
         pairs.update((i, pos[j]) for j in lane.successors if j in pos)
         pairs.update((pos[j], i) for j in lane.predecessors if j in pos)

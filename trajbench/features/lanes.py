@@ -207,10 +207,3 @@ def assemble_lanes(
         "lanes/segment": ac["lanes/segment"],
     }
 
-
-def build_lane_arrays(
-    lanes: tuple[LaneSegment, ...], config: FeatureConfig, frame: SceneFrame
-) -> dict[str, np.ndarray]:
-    """All reference ``lanes/*`` tensors (see the module table) in the scene frame of `frame`."""
-    prims = lane_primitives(lanes, config, frame)
-    return assemble_lanes(prims, prims, config)

@@ -190,7 +190,8 @@ def displacement_metrics(
     for kk in ks:
         c = min(kk, m)
         part = _reduce(
-            ade[:, :c], fde[:, :c], None if raw is None else raw[:, :c], renormalize, miss_threshold
+            None if ade is None else ade[:, :c], fde[:, :c], None if raw is None else raw[:, :c],
+            renormalize, miss_threshold,
         )
         out.update({f"{name}_k{kk}": value for name, value in part.items()})
     return out

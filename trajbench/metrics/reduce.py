@@ -149,7 +149,7 @@ class MetricAccumulator:
         overall = self._cells.get((None, None), _Cell())
         by: dict[str, dict[str, dict[str, float]]] = {}
         for (group, label), cell in sorted(self._cells.items(), key=_key_order):
-            if group is not None:
+            if group is not None and label is not None:  # (None, None) is the overall cell
                 by.setdefault(group, {})[label] = self._means(cell)
         return {"overall": self._means(overall), "by": by}
 
@@ -162,7 +162,7 @@ class MetricAccumulator:
         overall = self._cells.get((None, None), _Cell())
         by: dict[str, dict[str, dict[str, int]]] = {}
         for (group, label), cell in sorted(self._cells.items(), key=_key_order):
-            if group is not None:
+            if group is not None and label is not None:
                 by.setdefault(group, {})[label] = counts(cell)
         return {"overall": counts(overall), "by": by}
 

@@ -12,7 +12,6 @@ panels share one square view window centred on the focal agent's last observed p
 from __future__ import annotations
 
 import math
-import re
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -22,14 +21,13 @@ from matplotlib.collections import LineCollection, PatchCollection
 from matplotlib.colors import ListedColormap
 from matplotlib.lines import Line2D
 from matplotlib.patches import Polygon
-from tqdm import tqdm
 
-from trajbench.adapter import DatasetAdapter
+from trajbench.adapter import DatasetAdapter, ScenarioNotFoundError
 from trajbench.evaluation.ground_truth import category_mask, scene_ground_truth
 from trajbench.evaluation.store import PredictionStore, Provenance
 from trajbench.metrics import displacement_metrics
 from trajbench.plots._canvas import new_figure, save_png
-from trajbench.scene import ObjectType, Scene, SceneError, TrackCategory
+from trajbench.scene import ObjectType, Scene, TrackCategory
 
 #: smallest / largest automatic half width of the view window (m)
 MIN_RADIUS, MAX_RADIUS, MARGIN = 30.0, 200.0, 10.0
@@ -44,50 +42,22 @@ _COLORS = {"focal_hist": "#d62728", "scored_hist": "#1f77b4", "other_hist": "#7f
 # --- data ----------------------------------------------------------------------------------
 
 
-class ScenarioNotFoundError(KeyError):
-    """A scenario id missing from a dataset split or a prediction store (the message names
-    both); prints as its message, not as a quoted key."""
-
-    def __str__(self) -> str:
-        return str(self.args[0]) if self.args else ""
-
-
-def _tokens(path: Path) -> set[str]:
-    return set(re.split(r"[^0-9A-Za-z-]+", str(path))) | {path.stem}
-
-
 def load_scenario(adapter: DatasetAdapter, root: str | Path, split: str, scenario_id: str,
                   progress: bool = True) -> Scene:
-    """The `Scene` of `scenario_id` in `split` under `root`.
+    """The `Scene` of `scenario_id` in `split` under `root`: ``adapter.find`` then ``load``.
 
-    Files whose path (relative to ``root/split``) names the id are tried first; the others are
-    only read (with a progress bar) when none of those holds it. Raises
-    `ScenarioNotFoundError` (a ``KeyError``) naming the scenario, the root and the split when no
-    file does.
+    Raises `ScenarioNotFoundError` (a ``KeyError``) naming the scenario, the dataset, the root
+    and the split when no file holds it (or the file named after it holds another scenario), and
+    `SceneError` when its file is unusable. `progress` is accepted for compatibility; the
+    built-in adapters find the file by its name.
     """
-    root = Path(root)
-    files = [Path(f) for f in adapter.scenario_files(root, split)]
-    base = root / split
-
-    def rel(f: Path) -> Path:
-        return f.relative_to(base) if f.is_relative_to(base) else Path(f.name)
-
-    named = [f for f in files if scenario_id in _tokens(rel(f))]
-    rest = [f for f in files if scenario_id not in _tokens(rel(f))]
-    errors: list[str] = []
-    for group, bar in ((named, False), (rest, progress)):
-        for path in tqdm(group, disable=not bar, unit="scene", desc=f"find {scenario_id}"):
-            try:
-                scene = adapter.load(path, split)
-            except SceneError as exc:
-                errors.append(str(exc))
-                continue
-            if scene.meta.scenario_id == scenario_id:
-                return scene
-    hint = f"; {len(errors)} unreadable, e.g. {errors[0]}" if errors else ""
-    name = getattr(adapter, "name", type(adapter).__name__)
-    raise ScenarioNotFoundError(f"scenario {scenario_id!r} not found in dataset {name} at {base} "
-                                f"({len(files)} scenario files{hint})")
+    path = adapter.find(Path(root), split, scenario_id)
+    scene = adapter.load(path, split)
+    if scene.meta.scenario_id != scenario_id:
+        raise ScenarioNotFoundError(f"scenario {scenario_id!r} not found in dataset "
+                                    f"{adapter.name or type(adapter).__name__}: {path}, named "
+                                    f"after it, holds scenario {scene.meta.scenario_id!r}")
+    return scene
 
 
 def oracle_store(scene: Scene, tracks: str = "scored") -> PredictionStore:

@@ -69,9 +69,9 @@ def score_rollout(r: Rollout) -> dict[str, Any]:
         collided[method] = (c_sim & ~c_log).any(axis=(1, 2))
         collided[f"log_{method}"] = c_log.any(axis=(1, 2))
     on_sim = drivable(sim[idx, fut], scene.map)
+    on_log = drivable(log[idx, fut], scene.map)  # None (no map) exactly when on_sim is
     offroad = log_offroad = None
-    if on_sim is not None:
-        on_log = drivable(log[idx, fut], scene.map)
+    if on_sim is not None and on_log is not None:
         offroad = (~on_sim & on_log).any(axis=1)
         log_offroad = (~on_log).any(axis=1)
     seg = slice(r.start - KINEMATIC_CONTEXT, scene.num_steps)

@@ -96,12 +96,12 @@ def _select(store: PredictionStore, multi_world: bool, expected: ExpectedTracks 
         tracks = list(expected.tracks[sid]) if multi_world else [focal]
         chosen = []
         for tid in tracks:
-            r = index.get((sid, tid))
-            if r is None:
+            row = index.get((sid, tid))
+            if row is None:
                 what = "focal" if tid == focal else "scored"
                 problems.append(Problem(sid, tid, f"{what} track has no prediction"))
             else:
-                chosen.append(r)
+                chosen.append(row)
         if len(chosen) == len(tracks):  # the focal row is among them
             rows += chosen
             prob_rows += [index[(sid, focal)]] * len(chosen)

@@ -1,8 +1,7 @@
 """What a split expects in a submission: its scenario ids and their scored tracks.
 
-* `dataset_scenarios` lists the scenario ids of a split from the adapter's `scenario_files`
-  (AV2 layout: the file stem without ``scenario_``; AV1: the CSV stem, as the adapters name
-  them).
+* `dataset_scenarios` maps the scenario ids of a split to their files: the adapter's
+  `scenario_id` of each of its `scenario_files` (for the built-in adapters, from the file name).
 * `expected_tracks` gives, per scenario, the **scored tracks** (FOCAL and SCORED categories, in
   the scene's order) and the focal track. For AV2-format files it reads only the
   ``scenario_id``, ``track_id`` and ``object_category`` columns of each scenario parquet (the
@@ -28,16 +27,10 @@ from trajbench.submission.problems import Problem, raise_if_any
 CATEGORY_COLUMNS = ("scenario_id", "track_id", "object_category")
 
 
-def scenario_id_of(path: Path, data_format: str) -> str:
-    """The scenario id the adapter gives the file `path` (``scenario_<id>.parquet`` or ``<id>``)."""
-    stem = Path(path).stem
-    return stem.removeprefix("scenario_") if data_format == "av2" else stem
-
-
 def dataset_scenarios(adapter: DatasetAdapter, root: str | Path, split: str) -> dict[str, Path]:
-    """Scenario id -> file of every scenario of `split` under `root` (the adapter's list)."""
-    fmt = adapter.data_format(Path(root), split)
-    return {scenario_id_of(p, fmt): Path(p) for p in adapter.scenario_files(Path(root), split)}
+    """Scenario id -> file of every scenario of `split` under `root` (``adapter.scenario_id``)."""
+    files = adapter.scenario_files(Path(root), split)
+    return {adapter.scenario_id(Path(p), split): Path(p) for p in files}
 
 
 @dataclass(frozen=True)

@@ -33,18 +33,19 @@ def submission_format(path: str | Path) -> str:
 
 
 def _rows_av2(path: Path, expected: ExpectedTracks | None) -> tuple[list, list[Problem]]:
-    rows, problems = [], []
+    rows: list = []
+    problems: list[Problem] = []
     for sid, (probs, tracks) in sorted(read_av2(path).items()):
-        scored = None if expected is None else expected.tracks.get(sid, {})
+        scored = {} if expected is None else expected.tracks.get(sid, {})
         for tid, trajs in tracks.items():
-            if scored is None:
-                cat = TrackCategory.FOCAL if len(tracks) == 1 else TrackCategory.SCORED
+            if expected is None:
+                cat = int(TrackCategory.FOCAL if len(tracks) == 1 else TrackCategory.SCORED)
             elif tid not in scored:
                 problems.append(Problem(sid, tid, f"not a scored track of {expected.split}"))
                 continue
             else:
                 cat = scored[tid]
-            rows.append((sid, tid, int(cat), trajs, probs))
+            rows.append((sid, tid, cat, trajs, probs))
     return rows, problems
 
 

@@ -1,8 +1,11 @@
-"""Random but well-formed padded batches for tests and benchmarks (no dataset needed).
+"""Random but well-formed padded DGFNet batches for tests and benchmarks (no dataset needed).
 
 Scenes of given (actors, lane segments) sizes: straight-ish actor tracks in their local frames,
 10-point lane segments, token centres/headings in a 100 m scene, and the RPE computed from them
 by `trajbench.features.rpe.relative_pose_encoding` on the padded token grid.
+
+Used by ``tests/predictors/test_dgfnet.py`` (``tests/support`` is on pytest's pythonpath) and by
+``benchmarks/dgfnet_speed.py`` (which puts ``tests/support`` on ``sys.path``).
 """
 
 from __future__ import annotations
@@ -13,8 +16,7 @@ import torch
 from tensordict import TensorDict
 
 from trajbench.features.rpe import relative_pose_encoding
-
-from .config import DGFNetConfig
+from trajbench.predictors.dgfnet.config import DGFNetConfig
 
 
 def random_batch(

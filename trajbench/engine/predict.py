@@ -1,8 +1,8 @@
-"""Evaluation: a predictor over a split → a prediction store (city frame) and its metrics.
+"""Prediction: a predictor over a split → a prediction store (city frame) and its metrics.
 
 `predict_store` runs a model over a feature cache in batches and keeps every real agent's K
 trajectories (converted once by `trajbench.forecast.forecast_to_city`) with provenance.
-`evaluate` adds the data preparation (preprocess the split into the shared cache) and the
+`evaluate_model` adds the data preparation (preprocess the split into the shared cache) and the
 scoring (`trajbench.evaluation.scoring`) against ground truth read by the dataset adapter
 (`trajbench.evaluation.ground_truth`), and writes ``OUT/predictions.parquet`` and
 ``OUT/metrics.json`` atomically. A split without futures (a test split) gets a store and no
@@ -11,22 +11,21 @@ metrics.
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import torch
 from tqdm import tqdm
 
+from trajbench.adapter import DatasetAdapter
 from trajbench.data.batch import SceneDataset, make_loader
-from trajbench.data.preprocess import preprocess
+from trajbench.engine.data import prepare_split
+from trajbench.evaluation.ground_truth import load_ground_truth
+from trajbench.evaluation.results import EvalMetrics
+from trajbench.evaluation.scoring import score_store
 from trajbench.evaluation.store import PredictionStore, Provenance
-from trajbench.features.config import FeatureConfig
 from trajbench.forecast import Predictor, forecast_to_city
-from trajbench.io import atomic_write_text
-from trajbench.registry import DATASETS
 
 PROTOCOLS = {"av1": ("av1",), "av2": ("av2", "av2_multi")}
 
@@ -37,7 +36,7 @@ class EvalResult:
 
     store_path: Path
     metrics_path: Path | None
-    metrics: dict[str, Any] | None
+    metrics: EvalMetrics | None
 
 
 def predict_store(
@@ -69,57 +68,31 @@ def predict_store(
     return PredictionStore.concat(parts)
 
 
-def prepare_split(
-    dataset: str,
-    root: str | Path,
-    split: str,
-    cache_root: str | Path,
-    options: dict[str, Any] | None = None,
-    limit: int | None = None,
-    layout: str | None = None,
-    progress: bool = True,
-):
-    """Preprocess `split` (resumable, shared by version hash) → (adapter, feature cache dir)."""
-    adapter = DATASETS.get(dataset).build(**(options or {}))
-    data_layout = adapter.data_format(Path(root), split)
-    if layout is not None and layout != data_layout:
-        raise ValueError(f"{root}/{split} holds {data_layout} data but the predictor needs "
-                         f"the {layout} layout")
-    report = preprocess(adapter, root, split, cache_root, config=FeatureConfig.for_dataset(
-        data_layout), limit=limit, progress=progress, dataset_name=dataset)
-    if report.failed:
-        print(report.summary())
-    return adapter, report.cache_dir, data_layout
-
-
-def evaluate(
+def evaluate_model(
     model: Predictor,
     provenance: Provenance,
+    adapter: DatasetAdapter,
     root: str | Path,
     out_dir: str | Path,
     cache_root: str | Path,
-    options: dict[str, Any] | None = None,
     limit: int | None = None,
     batch_size: int = 16,
     device: str | torch.device = "cpu",
     progress: bool = True,
 ) -> EvalResult:
-    """Predict `provenance.split` of `provenance.dataset` under `root`, write the store, score it.
+    """Predict `provenance.split` under `root` with `adapter`, write the store, score it.
 
     Metrics follow the data's protocol: AV1 (focal agent, K = 6 and 1, renormalised), AV2
-    single-agent (focal, probabilities as given) plus AV2 multi-world (scored tracks)."""
-    from trajbench.evaluation.ground_truth import load_ground_truth
-    from trajbench.evaluation.scoring import score_store
-
+    single-agent (focal, probabilities as given) plus AV2 multi-world (scored tracks). Scenarios
+    that preprocessing skipped are listed in the metrics (``skipped_scenarios``)."""
     start = time.perf_counter()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    adapter, cache_dir, layout = prepare_split(
-        provenance.dataset, root, provenance.split, cache_root, options, limit,
-        getattr(model, "layout", None), progress,
-    )
-    store = predict_store(model, SceneDataset(cache_dir), provenance, batch_size, device,
-                          progress=progress)
+    prepared = prepare_split(adapter, provenance.dataset, root, provenance.split, cache_root,
+                             limit=limit, layout=getattr(model, "layout", None),
+                             progress=progress)
+    store = predict_store(model, SceneDataset(prepared.cache_dir), provenance, batch_size,
+                          device, progress=progress)
     store_path = store.write(out / "predictions.parquet")
     try:
         truth, failures = load_ground_truth(adapter, Path(root), provenance.split,
@@ -128,16 +101,12 @@ def evaluate(
     except ValueError as exc:  # e.g. a test split: no futures to score against
         print(f"no metrics for {provenance.split}: {exc}")
         return EvalResult(store_path, None, None)
-    metrics: dict[str, Any] = {
-        "provenance": provenance.to_dict(),
-        "num_scenarios": len(store.scenarios()),
-        "ground_truth_failures": failures,
-    }
-    for protocol in PROTOCOLS[layout]:
-        metrics[protocol] = score_store(store, truth, protocol=protocol)
-    metrics["protocol"] = PROTOCOLS[layout][0]
-    metrics["metrics"] = metrics[metrics["protocol"]]["metrics"]
-    metrics["seconds"] = time.perf_counter() - start
-    metrics_path = out / "metrics.json"
-    atomic_write_text(metrics_path, json.dumps(metrics, indent=1, default=float))
+    scores = {protocol: score_store(store, truth, protocol=protocol)
+              for protocol in PROTOCOLS[prepared.layout]}
+    metrics = EvalMetrics(
+        provenance=provenance.to_dict(), protocol=PROTOCOLS[prepared.layout][0], scores=scores,
+        num_scenarios=len(store.scenarios()), ground_truth_failures=failures,
+        skipped_scenarios=list(prepared.report.failures),
+        seconds=time.perf_counter() - start)
+    metrics_path = metrics.write(out / "metrics.json")
     return EvalResult(store_path, metrics_path, metrics)

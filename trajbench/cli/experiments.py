@@ -1,0 +1,130 @@
+"""``trajbench reproduce`` and ``trajbench compare``: argv → `ReproduceSetup` and a launcher."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from trajbench.cli.options import add_option_argument, parse_assignments
+
+
+def _setup(args: argparse.Namespace):
+    """The `ReproduceSetup` of the options shared by ``reproduce`` and ``compare``."""
+    from trajbench.experiments.reproduce import ReproduceSetup
+    from trajbench.experiments.specs import LEADERBOARDS, SCALES
+
+    scale = SCALES[args.scale].with_(
+        epochs=args.epochs, batch_size=args.batch_size, synthetic_train=args.train_scenes,
+        synthetic_val=args.val_scenes,
+    )
+    return ReproduceSetup(
+        dataset=args.dataset, root=Path(args.root) if args.root else None,
+        options=parse_assignments(args.option, "--option"), scale=scale, seeds=args.seeds,
+        workdir=Path(args.workdir), results_dir=Path(args.results or LEADERBOARDS / "results"),
+        progress=not args.no_progress,
+    )
+
+
+def _launcher(args: argparse.Namespace):
+    from trajbench.experiments.launchers import make_launcher
+
+    options = parse_assignments(args.launcher_option, "--launcher-option")
+    if args.no_wait and args.launcher != "submitit":
+        raise ValueError("--no-wait applies to --launcher submitit only")
+    return make_launcher(args.launcher, Path(args.workdir), options, wait=not args.no_wait)
+
+
+def _print_plan(requests: list) -> int:
+    from trajbench.cli.requests import command_line
+
+    lines = [command_line(r) for r in requests]
+    print("\n".join(lines) if lines else "# every run of this table is finished")
+    return 0
+
+
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    from trajbench.experiments.kinds import KINDS
+    from trajbench.experiments.reproduce import pending_requests, reproduce
+    from trajbench.experiments.specs import list_tables, load_table
+
+    if args.list:
+        for name in list_tables():
+            spec = load_table(name)
+            print(f"{name:<13} {spec.title} [{len(spec.rows)} rows, {spec.seeds} seed(s), "
+                  f"{KINDS[spec.kind].describe(spec)}; split {spec.split}]")
+        return 0
+    setup = _setup(args)
+    if args.plan or args.launcher == "plan":
+        return _print_plan(pending_requests(load_table(args.table), setup))
+    launcher = None if args.aggregate else _launcher(args)
+    _, md, _ = reproduce(args.table, setup, aggregate_only=args.aggregate, launcher=launcher)
+    print(md.read_text())
+    return 0
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from trajbench.experiments.compare import compare, compare_spec
+    from trajbench.experiments.reproduce import pending_requests
+
+    setup = _setup(args)
+    if args.plan or args.launcher == "plan":
+        spec = compare_spec(args.predictors, with_defaults=not args.no_defaults)
+        return _print_plan(pending_requests(spec, setup))
+    launcher = None if args.aggregate else _launcher(args)
+    _, md, _ = compare(args.predictors, setup, with_defaults=not args.no_defaults,
+                       launcher=launcher, aggregate_only=args.aggregate)
+    print(md.read_text())
+    return 0
+
+
+def _add_run_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--dataset", default="synthetic")
+    p.add_argument("--root", help="dataset root (synthetic: generated under --workdir)")
+    add_option_argument(p)
+    p.add_argument("--scale", default="smoke", choices=("smoke", "small", "paper"))
+    p.add_argument("--seeds", type=int, help="seeds per learned row (default: the table's)")
+    p.add_argument("--workdir", default="trajbench-work", help="runs, caches and data")
+    p.add_argument("--results", help="results folder (default: leaderboards/results)")
+    p.add_argument("--epochs", type=int, help="override the scale's epochs")
+    p.add_argument("--batch-size", type=int, help="override the scale's batch size")
+    p.add_argument("--train-scenes", type=int, help="override the synthetic train size")
+    p.add_argument("--val-scenes", type=int, help="override the synthetic val size")
+    p.add_argument("--plan", action="store_true",
+                   help="print one shell command per pending run instead of running "
+                        "(same as --launcher plan)")
+    p.add_argument("--aggregate", action="store_true",
+                   help="only build the table from the runs that are finished")
+    p.add_argument("--launcher", choices=("local", "plan", "submitit"), default="local",
+                   help="local: in this process (default); plan: print the commands; "
+                        "submitit: one cluster job per pending run (SLURM, or cluster=local)")
+    p.add_argument("--launcher-option", action="append", default=[], metavar="KEY=VALUE",
+                   help="submitit: cluster=slurm|local|debug, partition=..., gpus_per_node=..., "
+                        "timeout_min=..., cpus_per_task=..., mem_gb=...")
+    p.add_argument("--no-wait", action="store_true",
+                   help="submitit: return once submitted; build the table later with "
+                        "--aggregate")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add ``reproduce`` and ``compare`` to the ``trajbench`` parser."""
+    p = sub.add_parser(
+        "reproduce", help="train and evaluate every row of a paper table, write the table",
+        description="Runs every pending job of TABLE (resumable), then writes "
+                    "leaderboards/results/<table>-<dataset>-<scale>.md and .json. With no "
+                    "arguments: the ablation table on the synthetic default at smoke scale.")
+    p.add_argument("table", nargs="?", default="ablation")
+    p.add_argument("--list", action="store_true", help="list the tables and what each needs")
+    _add_run_options(p)
+    p.set_defaults(func=cmd_reproduce)
+
+    p = sub.add_parser(
+        "compare", help="your predictors beside DGFNet and the baselines (same protocol)",
+        description="Trains and evaluates every predictor (resumable), then writes "
+                    "leaderboards/results/compare-<dataset>-<scale>.md and .json: accuracy, "
+                    "parameters, batch-1 latency, and breakdowns by difficulty.")
+    p.add_argument("--predictors", nargs="+", required=True, help="registry names")
+    p.add_argument("--no-defaults", action="store_true",
+                   help="do not add constant_velocity, lanegcn and dgfnet")
+    _add_run_options(p)
+    p.set_defaults(func=cmd_compare)

@@ -1,0 +1,117 @@
+"""The engine's entry points: `train` (a `TrainRequest`) and `evaluate` (an `EvalRequest`).
+
+Both resolve the request (registry names, adapter, data layout, run spec) and run it through
+the same code whether the caller is the CLI, ``reproduce`` / ``compare`` or a cluster job.
+"""
+
+from __future__ import annotations
+
+from dataclasses import fields, is_dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from trajbench.engine.distributed import env_world, init_distributed, shutdown
+from trajbench.engine.loop import TrainResult, train_run
+from trajbench.engine.predict import EvalResult, evaluate_model
+from trajbench.engine.requests import EvalRequest, TrainRequest
+from trajbench.engine.runs import RunSpec, load_model, make_spec
+from trajbench.evaluation.store import Provenance
+from trajbench.features.config import FeatureConfig
+from trajbench.io import stable_digest
+from trajbench.registry import PREDICTORS, build_adapter
+
+
+def resolve_train(request: TrainRequest, world_size: int | None = None) -> RunSpec:
+    """The `RunSpec` of `request` (checks predictor, data and recipe; writes nothing).
+
+    `world_size`: the number of processes (default: from the torchrun environment)."""
+    if world_size is None:
+        _, world_size, _ = env_world()
+    return make_spec(
+        request.predictor, request.dataset, request.root, seed=request.seed,
+        options=dict(request.options), overrides=dict(request.overrides), epochs=request.epochs,
+        batch_size=request.batch_size,
+        lr_milestones=list(request.lr_milestones) if request.lr_milestones else None,
+        lr_values=list(request.lr_values) if request.lr_values else None,
+        mirror=request.mirror, val_schedule=request.val_schedule,
+        limit_train=request.limit_train, limit_val=request.limit_val, world_size=world_size)
+
+
+def train(request: TrainRequest) -> TrainResult:
+    """Train (or resume, or skip when finished) the run of `request` in ``request.out``.
+
+    Under torchrun every process calls this with the same request; the process group is set up
+    and torn down here."""
+    spec = resolve_train(request)
+    info = init_distributed(request.device)
+    try:
+        return train_run(spec, request.out, workdir=request.workdir, cache_root=request.cache,
+                         threads=request.threads, progress=request.progress,
+                         keep_milestones=request.keep_milestones, force=request.force,
+                         num_workers=request.workers, info=info)
+    finally:
+        shutdown(info)
+
+
+def horizon_overrides(predictor: str, overrides: dict[str, Any], layout: str) -> dict[str, Any]:
+    """A training-free predictor with a ``future_steps`` field predicts the data's horizon
+    (AV1 30, AV2 60 steps) unless the overrides set ``future_steps``."""
+    config = PREDICTORS.get(predictor).config
+    if "future_steps" in overrides or not (
+        is_dataclass(config) and "future_steps" in {f.name for f in fields(config)}
+    ):
+        return dict(overrides)
+    return {**overrides, "future_steps": FeatureConfig.for_dataset(layout).future_steps}
+
+
+def evaluation_id(predictor: str, config: dict[str, Any], feature_config: dict[str, Any],
+                  data: str, seed: int, split: str) -> str:
+    """The id of an evaluation without a training run: the hash of what determines its result
+    (resolved predictor config, feature config, data fingerprint, seed, split)."""
+    return stable_digest({"predictor": predictor, "config": config,
+                          "feature_config": feature_config, "data": data, "seed": seed,
+                          "split": split})
+
+
+def evaluate(request: EvalRequest) -> EvalResult:
+    """Predict ``request.split`` into ``request.out/predictions.parquet`` and score it.
+
+    With ``run``: the run's predictor at ``checkpoint``, on the run's dataset (``root`` may point
+    to the same data elsewhere). Without: ``predictor`` built from its defaults plus
+    ``overrides`` (the data's horizon for training-free predictors)."""
+    if request.threads:
+        torch.set_num_threads(request.threads)
+    out = Path(request.out)
+    if request.run is not None:
+        model, info = load_model(request.run, request.checkpoint, device=request.device)
+        spec = info.spec
+        adapter = build_adapter(spec.dataset, spec.options)
+        root = Path(request.root or spec.root)
+        limit = request.limit if request.limit is not None else (
+            spec.limit_val if request.split == "val" else None)
+        provenance = Provenance(spec.dataset, request.split, spec.predictor,
+                                run_id=info.run_id, checkpoint=str(info.checkpoint),
+                                config_hash=info.run_id,
+                                extra={"epoch": info.epoch, "seed": spec.seed})
+        cache = Path(request.cache) if request.cache else Path(request.run).resolve().parent / \
+            "cache"
+    else:
+        assert request.predictor and request.dataset and request.root  # EvalRequest checks
+        adapter = build_adapter(request.dataset, request.options)
+        root = Path(request.root)
+        layout = adapter.data_format(root, request.split)
+        overrides = horizon_overrides(request.predictor, dict(request.overrides), layout)
+        entry = PREDICTORS.get(request.predictor)
+        model = entry.build(**overrides)
+        if any(p.requires_grad for p in model.parameters()):
+            print(f"note: {request.predictor} is evaluated with untrained (random) weights")
+        limit = request.limit
+        provenance = Provenance(request.dataset, request.split, request.predictor,
+                                config_hash=stable_digest(
+                                    {"predictor": request.predictor, "overrides": overrides},
+                                    12))
+        cache = Path(request.cache) if request.cache else out.resolve().parent / "cache"
+    return evaluate_model(model, provenance, adapter, root, out, cache, limit,
+                          request.batch_size, request.device, progress=request.progress)

@@ -1,0 +1,94 @@
+"""Typed requests: what a caller asks the engine to do, as plain frozen dataclasses.
+
+`TrainRequest` and `EvalRequest` are the engine's API (`trajbench.engine.train`,
+`trajbench.engine.evaluate`). The CLI builds them from argv, `reproduce` and `compare` build the
+same objects directly, and ``reproduce --plan`` renders argv *from* them
+(`trajbench.cli.requests.to_argv`), so a planned command and an in-process job are the same
+request. Nothing here imports torch: building a request is cheap and side-effect free; the
+engine resolves and checks it (predictor config, data layout, fingerprints) when it runs it.
+
+Field values are JSON-able (paths as `Path`, sequences as tuples) so that a request
+round-trips through argv exactly: ``from_argv(to_argv(r)) == r``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+#: mirror augmentation modes (None: no augmentation)
+MIRROR_MODES = ("fixed", "reference")
+#: validation schedules (`trajbench.engine.schedule.ValSchedule.named`)
+VAL_SCHEDULES = ("auto", "every", "reference")
+
+
+@dataclass(frozen=True)
+class TrainRequest:
+    """Train (or resume, or skip when finished) one run of `predictor` on `dataset`.
+
+    ``options`` are dataset-adapter options, ``overrides`` predictor-config fields; ``out`` is the
+    run folder, ``workdir`` the shared folder of runs (default: ``out``'s parent) and ``cache``
+    the feature-cache root (default: ``workdir/cache``). ``lr_milestones`` / ``lr_values`` replace
+    the reference polyline schedule (None: the reference one). ``device``, ``threads``,
+    ``workers``, ``keep_milestones``, ``force`` and ``progress`` are runtime choices: they never
+    change the run id.
+    """
+
+    predictor: str
+    dataset: str
+    root: Path
+    seed: int
+    out: Path
+    options: dict[str, Any] = field(default_factory=dict)
+    overrides: dict[str, Any] = field(default_factory=dict)
+    epochs: int = 50
+    batch_size: int = 16
+    lr_milestones: tuple[float, ...] | None = None
+    lr_values: tuple[float, ...] | None = None
+    mirror: str | None = "fixed"
+    val_schedule: str = "auto"
+    limit_train: int | None = None
+    limit_val: int | None = None
+    workdir: Path | None = None
+    cache: Path | None = None
+    device: str = "auto"
+    threads: int | None = None
+    workers: int = 0
+    keep_milestones: bool = True
+    force: bool = False
+    progress: bool = True
+
+
+@dataclass(frozen=True)
+class EvalRequest:
+    """Predict one split into a prediction store (``out/predictions.parquet``) and score it.
+
+    Either ``run`` (a training run folder; its dataset, root and options are the defaults) or
+    ``predictor`` + ``dataset`` + ``root`` for a predictor that needs no training. ``root``
+    given with ``run`` reads the same data from another folder. ``limit``: only the first N
+    scenarios of the split (None with ``run`` on ``val``: the run's own val limit).
+    """
+
+    out: Path
+    split: str = "val"
+    run: Path | None = None
+    checkpoint: str = "best"
+    predictor: str | None = None
+    dataset: str | None = None
+    root: Path | None = None
+    options: dict[str, Any] = field(default_factory=dict)
+    overrides: dict[str, Any] = field(default_factory=dict)
+    limit: int | None = None
+    cache: Path | None = None
+    batch_size: int = 16
+    device: str = "cpu"
+    threads: int | None = None
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.run is None and not (self.predictor and self.dataset and self.root):
+            raise ValueError("eval needs --run RUN_DIR, or --predictor, --dataset and --root")
+
+
+Request = TrainRequest | EvalRequest
