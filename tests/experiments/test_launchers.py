@@ -30,12 +30,15 @@ def _setup(tmp_path: Path) -> ReproduceSetup:
 @pytest.mark.slow
 def test_a_two_row_table_through_submitits_local_executor(tmp_path):
     setup = _setup(tmp_path)
-    launcher = SubmititLauncher(tmp_path / "work" / "submitit", cluster="local",
-                                options={"timeout_min": 20}, wait=False)
-    result, md, _ = reproduce(TWO_ROWS, setup, launcher=launcher)
-    # --no-wait: the rows are pending (submitted), not failed
-    assert all(r.status.startswith(("pending", "done")) for r in result.rows), \
-        [r.status for r in result.rows]
+    # --no-wait (with the debug executor, whose jobs only run when their result is asked for):
+    # the rows are pending and name the submitted jobs; nothing ran
+    launcher = SubmititLauncher(tmp_path / "work" / "submitit", cluster="debug", wait=False)
+    result, _, _ = reproduce(TWO_ROWS, setup, launcher=launcher)
+    assert [r.status.startswith("pending (submitted: job ") for r in result.rows] == [True, True]
+    assert len(pending_requests(TWO_ROWS, setup)) == 3  # CV eval, Agent-Base train + eval
+    with pytest.raises(ValueError, match="local executor stops its jobs"):
+        reproduce(TWO_ROWS, setup, launcher=SubmititLauncher(tmp_path / "s", cluster="local",
+                                                             wait=False))
     waiting = SubmititLauncher(tmp_path / "work" / "submitit", cluster="local",
                                options={"timeout_min": 20}, wait=True)
     result, md, js = reproduce(TWO_ROWS, setup, launcher=waiting)

@@ -36,6 +36,8 @@ def eval_argv(request: EvalRequest) -> list[str]:
     """``trajbench eval`` arguments of `request` (the inverse of `eval_request`)."""
     r, d = request, _DEFAULTS
     argv = ["eval"]
+    value: object  # the flags' values differ in type (paths, strings, numbers, None)
+    default: object
     for flag, value, default in (("--run", r.run, None), ("--checkpoint", r.checkpoint,
                                                            d.checkpoint),
                                  ("--predictor", r.predictor, None),

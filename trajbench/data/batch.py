@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -42,7 +43,7 @@ class SceneDataset(Dataset):
     """Scenes of a feature cache as ``(meta, arrays)`` samples of assembled reference tensors.
 
     Args:
-        cache: a `FeatureCache` or its directory.
+        cache: a `FeatureCache` or its directory (``str`` or ``Path``).
         mirror_mode: None (no augmentation), "fixed" or "reference".
         mirror_prob: probability that a sample is mirrored (the reference's 0.3).
         seed: augmentation seed; the draw for (seed, epoch, index) is deterministic.
@@ -52,7 +53,7 @@ class SceneDataset(Dataset):
     workers would keep the first epoch's draws forever).
     """
 
-    def __init__(self, cache: FeatureCache | str, mirror_mode: MirrorMode | None = None,
+    def __init__(self, cache: FeatureCache | str | Path, mirror_mode: MirrorMode | None = None,
                  mirror_prob: float = 0.3, seed: int = 0) -> None:
         self.cache = cache if isinstance(cache, FeatureCache) else FeatureCache(cache)
         self.config = self.cache.feature_config

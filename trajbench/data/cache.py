@@ -32,7 +32,7 @@ from safetensors.numpy import save_file
 
 import trajbench
 from trajbench.features.config import FeatureConfig
-from trajbench.io import durable_replace, temp_path
+from trajbench.io import durable_replace, stable_digest, temp_path
 
 FORMAT = "trajbench-cache/1"
 #: modules whose source defines the cached bytes (part of the cache version)
@@ -60,13 +60,12 @@ def code_version() -> str:
 
 def cache_version(adapter_fingerprint: str, config: FeatureConfig) -> str:
     """Hash of what shapes the cached bytes: adapter, feature config and feature code."""
-    blob = json.dumps([adapter_fingerprint, config.digest(), code_version()]).encode()
-    return hashlib.sha256(blob).hexdigest()[:12]
+    return stable_digest([adapter_fingerprint, config.digest(), code_version()], 12)
 
 
 def inputs_digest(files: list[str], shard_size: int) -> str:
     """Hash of the input file list and the sharding (a ``--limit`` run gets its own cache)."""
-    return hashlib.sha256(json.dumps([files, shard_size]).encode()).hexdigest()[:8]
+    return stable_digest([files, shard_size], 8)
 
 
 def shard_path(cache_dir: Path, index: int) -> Path:

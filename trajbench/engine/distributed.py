@@ -113,13 +113,6 @@ def mean_over_ranks(info: DistInfo, values: torch.Tensor) -> torch.Tensor:
     return values
 
 
-def sum_over_ranks(info: DistInfo, values: torch.Tensor) -> torch.Tensor:
-    values = values.detach().clone()
-    if info.distributed:
-        dist.all_reduce(values, op=dist.ReduceOp.SUM)
-    return values
-
-
 def wrap_model(model: torch.nn.Module, info: DistInfo) -> torch.nn.Module:
     """DDP around `model` when distributed (unused parameters allowed: DGFNet has some)."""
     if not info.distributed:

@@ -23,7 +23,7 @@ import random
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import IO, Any, cast
 
 import numpy as np
 import torch
@@ -48,7 +48,9 @@ from trajbench.engine.runs import (
 )
 from trajbench.engine.schedule import PolylineLR, ValSchedule, milestone_epochs
 from trajbench.engine.validate import BEST_METRIC, ValResult, validate
+from trajbench.features.augment import MirrorMode
 from trajbench.features.config import FeatureConfig
+from trajbench.forecast import Predictor
 from trajbench.io import atomic_write_text, remove_stale_temp_files
 from trajbench.registry import build_adapter
 
@@ -64,7 +66,7 @@ class TrainResult:
     metrics: dict[str, Any]
     skipped: bool
     seconds: float
-    model: torch.nn.Module | None = None
+    model: Predictor | None = None
     is_main: bool = True
 
 
@@ -72,7 +74,8 @@ class RunLog:
     """Append-only JSONL log (rank 0), flushed per line; `truncate` drops epochs >= n."""
 
     def __init__(self, path: Path, enabled: bool) -> None:
-        self.path, self.enabled, self._file = path, enabled, None
+        self.path, self.enabled = path, enabled
+        self._file: IO[str] | None = None
 
     def truncate(self, epochs_done: int) -> None:
         if not self.enabled or not self.path.is_file():
@@ -119,7 +122,11 @@ def seed_everything(seed: int) -> None:
 
 
 def _rng_record() -> dict[str, Any]:
-    np_state = np.random.get_state()
+    # legacy=True (the default) gives the tuple form for the global MT19937 state; numpy's stub
+    # types the no-argument call as the dict form
+    np_state = np.random.get_state(legacy=True)
+    if not isinstance(np_state, tuple):
+        raise TypeError(f"numpy's global RNG is not MT19937 ({np_state['bit_generator']})")
     return {"torch": torch.get_rng_state(),
             "numpy": [np_state[0], np_state[1].tolist(), *map(float, np_state[2:])],
             "python": [random.getstate()[0], list(random.getstate()[1])]}
@@ -193,7 +200,7 @@ class TrainContext:
     run_id: str
     run_dir: Path
     info: dist.DistInfo
-    model: torch.nn.Module
+    model: Predictor
     ddp_model: torch.nn.Module
     optimizer: torch.optim.Optimizer
     lr_at: PolylineLR
@@ -297,7 +304,9 @@ def _train(spec: RunSpec, run_dir: Path, workdir: Path, cache_root: Path | None,
         return TrainResult(run_dir, run_id, metrics, False, time.perf_counter() - t0, model)
 
     with_rpe = "rpe" in getattr(model, "consumes", ("rpe",))
-    train_set = SceneDataset(caches["train"], mirror_mode=spec.mirror,
+    # make_spec accepts only these modes (and `mirror` refuses others)
+    mirror_mode = cast("MirrorMode | None", spec.mirror)
+    train_set = SceneDataset(caches["train"], mirror_mode=mirror_mode,
                              mirror_prob=spec.mirror_prob, seed=spec.seed)
     val_set = SceneDataset(caches["val"])
     per_rank = spec.batch_size // info.world_size
@@ -343,7 +352,7 @@ def _run_epoch(ctx: TrainContext, state: TrainState, epoch: int) -> dict[str, An
                total=len(batches), desc=f"epoch {epoch + 1}/{spec.epochs}", disable=not ctx.show)
     for batch in bar:
         batch = _batch_to(batch, info.device)
-        losses = ctx.model.loss(ctx.ddp_model(batch), batch)  # type: ignore[operator]
+        losses = ctx.model.loss(ctx.ddp_model(batch), batch)
         ctx.optimizer.zero_grad(set_to_none=True)
         losses["loss"].backward()
         ctx.optimizer.step()

@@ -37,10 +37,11 @@ import json
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import torch
 
+from trajbench.forecast import Predictor
 from trajbench.io import atomic_write_text, durable_replace, stable_digest, temp_path
 from trajbench.registry import PREDICTORS
 
@@ -131,12 +132,16 @@ def config_from_dict(config_class: type | None, data: dict[str, Any]):
     return config_class(**kwargs)
 
 
-def build_predictor(name: str, config: dict[str, Any] | None = None):
-    """Predictor ``name`` built from a config dict (default config when None)."""
+def build_predictor(name: str, config: dict[str, Any] | None = None) -> Predictor:
+    """Predictor ``name`` built from a config dict (default config when None).
+
+    Registered factories build `Predictor` subclasses; the result is not checked at runtime, so
+    a plugin's ``nn.Module`` with the same ``forward``/``loss`` methods keeps working.
+    """
     entry = PREDICTORS.get(name)
     if config is None or entry.config is None:
-        return entry.build()
-    return entry.build(config_from_dict(entry.config, config))
+        return cast(Predictor, entry.build())
+    return cast(Predictor, entry.build(config_from_dict(entry.config, config)))
 
 
 # ---- config.json, DONE ----------------------------------------------------------------------
@@ -177,7 +182,8 @@ def find_run(workdir: str | Path, spec: RunSpec | str, done_only: bool = False) 
     done = [p for p in found if is_done(p)]
     if done_only:
         return done[0] if done else None
-    return (done or found or [None])[0]
+    candidates = done or found
+    return candidates[0] if candidates else None
 
 
 def check_run_dir(run_dir: Path, spec: RunSpec) -> None:
@@ -251,7 +257,7 @@ class RunInfo:
 
 
 def load_model(run_dir: str | Path, checkpoint: str | Path = "best",
-               device: str | torch.device = "cpu") -> tuple[torch.nn.Module, RunInfo]:
+               device: str | torch.device = "cpu") -> tuple[Predictor, RunInfo]:
     """The trained predictor of ``RUN_DIR`` (eval mode) and its `RunInfo`.
 
     `checkpoint`: ``"best"``, ``"last"`` or a checkpoint path. A folder written by an older
@@ -307,11 +313,14 @@ def make_spec(predictor: str, dataset: str, root: str | Path, *, seed: int,
     from trajbench.registry import build_adapter
 
     entry = PREDICTORS.get(predictor)
-    try:
-        config = entry.config(**(overrides or {})) if entry.config is not None else None
-    except TypeError as exc:
-        known = ", ".join(f.name for f in dataclasses.fields(entry.config))
-        raise ValueError(f"predictor {predictor!r}: bad --set ({exc}); fields: {known}") from None
+    config = None
+    if entry.config is not None:
+        try:
+            config = entry.config(**(overrides or {}))
+        except TypeError as exc:
+            known = ", ".join(f.name for f in dataclasses.fields(entry.config))
+            raise ValueError(f"predictor {predictor!r}: bad --set ({exc}); "
+                             f"fields: {known}") from None
     model = entry.build(config) if config is not None else entry.build()
     if not any(p.requires_grad for p in model.parameters()):
         raise ValueError(f"predictor {predictor!r} has no trainable parameters: nothing to "

@@ -19,7 +19,7 @@ from tensordict import TensorDict
 from tqdm.auto import tqdm
 
 from trajbench.engine.distributed import DistInfo, gather_objects
-from trajbench.forecast import Forecast
+from trajbench.forecast import Forecast, Predictor
 from trajbench.metrics import MetricAccumulator, displacement_metrics
 from trajbench.scene import TrackCategory
 
@@ -52,7 +52,7 @@ def focal_metrics(forecast: Forecast, batch: TensorDict) -> dict[str, torch.Tens
 
 
 @torch.no_grad()
-def validate(model: torch.nn.Module, loader, info: DistInfo, progress: bool = False,
+def validate(model: Predictor, loader, info: DistInfo, progress: bool = False,
              desc: str = "val") -> ValResult:
     """Run `model` (unwrapped, eval mode) over this rank's val batches; reduce over ranks."""
     was_training = model.training

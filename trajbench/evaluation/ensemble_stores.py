@@ -7,8 +7,6 @@ scenario for AV2 multi-world. Trajectories stay in the **city frame**.
 
 from __future__ import annotations
 
-import hashlib
-import json
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -22,6 +20,7 @@ from trajbench.evaluation.store import (
     pair_codes,
     scenario_slots,
 )
+from trajbench.io import stable_digest
 from trajbench.scene import TrackCategory
 
 #: scenarios per chunk of multi-world ensembling (bounds the padded [S, A, M*K, T, 2] copy)
@@ -75,8 +74,8 @@ def ensemble_stores(
     feats = "endpoint" if features == "endpoints" else features
     ref = stores[0]
     aligned = [ref] + [st.take(match_pairs(st.pairs(), ref.pairs())) for st in stores[1:]]
-    opts = dict(k=k, num_models=len(stores), features=feats, init=init, seed=seed,
-                reference_model=reference_model)
+    opts: dict[str, Any] = dict(k=k, num_models=len(stores), features=feats, init=init,
+                                seed=seed, reference_model=reference_model)
     trajs = np.zeros((len(ref), k, ref.num_steps, 2))
     probs = np.zeros((len(ref), k))
     if multi_world:
@@ -91,10 +90,10 @@ def ensemble_stores(
               "init": init, "seed": seed, "multi_world": multi_world,
               "reference_model": reference_model}
     members = [s.provenance.to_dict() for s in stores]
-    digest = hashlib.sha256(json.dumps([params, [m["config_hash"] for m in members],
-                                        [m["run_id"] for m in members]]).encode()).hexdigest()
+    digest = stable_digest([params, [m["config_hash"] for m in members],
+                            [m["run_id"] for m in members]])
     prov = Provenance(dataset=ref.provenance.dataset, split=ref.provenance.split,
-                      predictor="ensemble", config_hash=digest[:16],
+                      predictor="ensemble", config_hash=digest,
                       extra={"members": members, "ensemble": params})
     return PredictionStore(ref.scenario_ids, ref.track_ids, ref.categories, trajs, probs, prov)
 

@@ -1,7 +1,7 @@
 """Scores of a prediction store against the ground truth of its split.
 
-Ground truth comes from `trajbench.evaluation.ground_truth` (`load_ground_truth`, city frame)
-and ensembles of stores from `trajbench.evaluation.ensemble_stores`; both are re-exported here.
+Ground truth comes from `trajbench.evaluation.ground_truth` (`load_ground_truth`, city
+frame); ensembles of stores from `trajbench.evaluation.ensemble_stores`.
 
 * `score_store` scores a `PredictionStore` against a `GroundTruth` with the metric core
   (`trajbench.metrics`), never re-implementing a metric:
@@ -29,13 +29,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from trajbench.evaluation.ensemble_stores import ensemble_stores
-from trajbench.evaluation.ground_truth import (
-    GroundTruth,
-    category_mask,
-    load_ground_truth,
-    scene_ground_truth,
-)
+from trajbench.evaluation.ground_truth import GroundTruth, category_mask
 from trajbench.evaluation.store import (
     PredictionStore,
     match_pairs,
@@ -305,13 +299,4 @@ def _score_worlds(store, gt, ks, groups, allow_missing, miss_threshold, edges) -
                    pooled)
 
 
-__all__ = [
-    "DIFFICULTY_EDGES",
-    "GROUPS",
-    "PROTOCOLS",
-    "GroundTruth",
-    "ensemble_stores",
-    "load_ground_truth",
-    "scene_ground_truth",
-    "score_store",
-]
+__all__ = ["DIFFICULTY_EDGES", "GROUPS", "PROTOCOLS", "score_store"]

@@ -112,7 +112,8 @@ class SubmititLauncher:
     Args:
         folder: submitit's log folder (one sub-folder per job: stdout, stderr, pickles).
         cluster: ``None`` (SLURM when ``sbatch`` exists, else local), ``"slurm"``, ``"local"``
-            or ``"debug"`` (in this process).
+            (subprocesses of this process, so it must wait) or ``"debug"`` (in this process,
+            when the result is asked for).
         options: executor parameters: submitit's generic ones (``timeout_min``,
             ``gpus_per_node``, ``cpus_per_task``, ``mem_gb``, ``nodes``, ``tasks_per_node``,
             ``name``) and SLURM's (`SLURM_OPTIONS`, e.g. ``partition``).
@@ -142,6 +143,9 @@ class SubmititLauncher:
         if not pending:
             return outcomes
         executor = self.executor()
+        if not self.wait and executor.cluster == "local":
+            raise ValueError("--no-wait needs a cluster scheduler: submitit's local executor "
+                             "stops its jobs when this process exits; drop --no-wait")
         submitted = [(job, executor.submit(run_job, job)) for job in pending]
         for job, handle in submitted:
             print(f"submitted {job.predictor} seed {job.seed} as job {handle.job_id} "

@@ -89,10 +89,11 @@ class TableResult:
             row = asdict(r)
             row["mean"] = {m: r.mean(m) for m in self.metrics}
             row["std"] = {m: r.std(m) for m in self.metrics}
+            means = {m: r.mean(m) for m in self.metrics}
             row["difference"] = {
-                m: r.mean(m) - r.published[m]
-                for m in self.metrics
-                if r.mean(m) is not None and m in r.published
+                m: mean - r.published[m]
+                for m, mean in means.items()
+                if mean is not None and m in r.published
             }
             out["rows"].append(row)
         return out
@@ -173,14 +174,16 @@ def to_markdown(result: TableResult) -> str:
 def floor_summary(result: TableResult, metric: str = "min_fde_k6") -> str | None:
     """How many learned rows beat the constant-velocity floor on `metric` (if both are there)."""
     floor = next((r for r in result.rows if r.predictor == "constant_velocity"), None)
-    if floor is None or floor.mean(metric) is None:
+    floor_mean = floor.mean(metric) if floor is not None else None
+    if floor is None or floor_mean is None:
         return None
-    learned = [r for r in result.rows if r is not floor and r.mean(metric) is not None]
+    learned = [(r, mean) for r in result.rows
+               if r is not floor and (mean := r.mean(metric)) is not None]
     if not learned:
         return None
-    better = [r.label for r in learned if r.mean(metric) < floor.mean(metric)]
+    better = [r.label for r, mean in learned if mean < floor_mean]
     text = (f"**Learned rows beating the constant-velocity floor on {metric_label(metric)} "
-            f"({floor.mean(metric):.3f}): {len(better)} of {len(learned)}**")
+            f"({floor_mean:.3f}): {len(better)} of {len(learned)}**")
     return text + (f" ({', '.join(better)})." if better else ".")
 
 

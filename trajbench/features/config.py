@@ -8,10 +8,10 @@ picks the preset that matches a scene's dataset; every field can be overridden.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 from dataclasses import dataclass
 from typing import Literal
+
+from trajbench.io import stable_digest
 
 Layout = Literal["av1", "av2"]
 
@@ -80,5 +80,4 @@ class FeatureConfig:
 
     def digest(self) -> str:
         """Stable hash of every field (part of the cache version)."""
-        blob = json.dumps(self.to_dict(), sort_keys=True).encode()
-        return hashlib.sha256(blob).hexdigest()[:16]
+        return stable_digest(self.to_dict())
