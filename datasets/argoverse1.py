@@ -4,7 +4,28 @@ A sequence CSV has the columns ``TIMESTAMP, TRACK_ID, OBJECT_TYPE, X, Y, CITY_NA
 track and 10 Hz timestamp; ``OBJECT_TYPE`` is ``AGENT``, ``AV`` or ``OTHERS``). Its time grid is the
 sorted set of unique timestamps: 50 steps for train/val (20 observed + 30 future), 20 for test
 (observed only). With a ``map_dir`` (the official ``map_files/`` folder) the scene also gets the
-lanes around the AGENT, read by :mod:`trajbench.datasets.av1_map`.
+lanes around the AGENT, read by :mod:`trajbench.datasets.av1_map`, in the order the reference
+preprocessing takes them (argoverse-api's bbox query: the ``halluc_bbox_table`` row order).
+
+``CITY_NAME`` must be ``PIT``, ``MIA`` or three capital letters (it becomes part of the map file
+names); anything else (``../x``, ``pit``, an empty value) is a `SceneError` naming the file and
+the value.
+
+Option ``reference_float32`` (default false): round every position to float32, as the reference
+preprocessing does (its ``get_trajectories`` casts the padded tracks to float32) before its scene
+and agent-local frame transforms. Positions stay float64 arrays holding float32 values, and the
+frame arithmetic that follows stays in float64 where the reference works in float32: the option
+reproduces the cast, so expect agreement to float32 rounding, not bit for bit. Size of the
+effect, measured with trajbench's own pipeline (option on against off; NOT against the authors'
+pickles, since argoverse-api cannot be installed here) on the 125 real AV1 sample sequences and
+40 synthetic scenes with maps: city-frame positions move by at most 2.4e-4 m, the scene angle by
+at most 5.5e-4 rad (median 3e-6), scene-frame actor centres by at most 0.033 m and lane anchors
+by at most 0.061 m; headings of actors moving at least 1 m in 2 s by at most 1.5e-4 rad (city
+frame). Near-stationary actors are the exception: their displacement heading can change by up to
+2.8 rad and their agent-local tracks by up to 0.9 m. Against a float32 re-implementation of the
+reference's actor transforms (written from the spec; real samples) the option brings scene-frame
+centres from 0.021 m to 1.3e-5 m and the worst heading from 2.8 rad to 5.3e-3 rad. See the
+guide's section 9.
 """
 
 from __future__ import annotations
@@ -43,7 +64,7 @@ _CATEGORY = {
 _OBJECT_TYPE = {_AGENT: ObjectType.VEHICLE, _AV: ObjectType.VEHICLE, _OTHERS: ObjectType.UNKNOWN}
 _STRINGS = {"TRACK_ID": object, "OBJECT_TYPE": object, "CITY_NAME": object}
 #: bump whenever the Scenes produced for the same files change
-_FORMAT_VERSION = 1
+_FORMAT_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -51,11 +72,14 @@ class Av1Config:
     """Options of the ``av1`` adapter.
 
     ``map_dir``: the folder with the official AV1 map files (None: scenes without a map);
-    ``map_radius``: half side (m) of the AGENT-centred square whose lanes are kept.
+    ``map_radius``: half side (m) of the AGENT-centred square whose lanes are kept;
+    ``reference_float32``: round positions to float32 like the reference preprocessing (see the
+    module docstring for the size of the effect).
     """
 
     map_dir: str | Path | None = None
     map_radius: float = 80.0
+    reference_float32: bool = False
 
 
 class Av1Adapter(DatasetAdapter):
@@ -65,18 +89,27 @@ class Av1Adapter(DatasetAdapter):
     observed_steps = 20
     future_steps = 30
 
-    def __init__(self, map_dir: str | Path | None = None, map_radius: float = 80.0) -> None:
+    def __init__(
+        self,
+        map_dir: str | Path | None = None,
+        map_radius: float = 80.0,
+        reference_float32: bool = False,
+    ) -> None:
         self.map_dir = None if map_dir in (None, "") else Path(map_dir)
         self.map_radius = float(map_radius)
         if not (math.isfinite(self.map_radius) and self.map_radius > 0):
             raise ValueError(f"map_radius must be a positive number, got {map_radius!r}")
+        if not isinstance(reference_float32, bool):
+            raise ValueError(f"reference_float32 must be true or false, got {reference_float32!r}")
+        self.reference_float32 = reference_float32
 
     def fingerprint_modules(self) -> tuple:
         return (av1_map,)
 
     def fingerprint(self) -> str:
         maps = "no-map" if self.map_dir is None else f"map={self.map_dir.resolve()}"
-        return f"{super().fingerprint()}:v{_FORMAT_VERSION}:{maps}:r={self.map_radius:g}"
+        f32 = ":f32" if self.reference_float32 else ""
+        return f"{super().fingerprint()}:v{_FORMAT_VERSION}:{maps}:r={self.map_radius:g}{f32}"
 
     def scenario_files(self, root: Path, split: str) -> list[Path]:
         """``root/split/data/*.csv`` (else ``root/split/*.csv``), by integer sequence id.
@@ -109,7 +142,7 @@ class Av1Adapter(DatasetAdapter):
         """
         path = Path(path)
         frame = _read_csv(path)
-        timestamps, tracks, city = _tracks(path, frame)
+        timestamps, tracks, city = _tracks(path, frame, self.reference_float32)
         observed = self.observed_steps
         future = len(timestamps) - observed
         scene_map = SceneMap()
@@ -134,7 +167,11 @@ class Av1Adapter(DatasetAdapter):
 @DATASETS.register("av1", config=Av1Config)
 def av1_adapter(config: Av1Config) -> Av1Adapter:
     """Argoverse 1.1 motion forecasting CSVs (20 + 30 steps at 10 Hz), optional HD map."""
-    return Av1Adapter(map_dir=config.map_dir, map_radius=config.map_radius)
+    return Av1Adapter(
+        map_dir=config.map_dir,
+        map_radius=config.map_radius,
+        reference_float32=config.reference_float32,
+    )
 
 
 def _sequence_sort_key(path: Path) -> tuple[int, int, str]:
@@ -191,12 +228,23 @@ def _read_csv(path: Path) -> dict[str, np.ndarray]:
     return columns
 
 
-def _tracks(path: Path, frame: dict[str, np.ndarray]) -> tuple[np.ndarray, Tracks, str]:
-    """``(timestamps [T], tracks, city)``; tracks ordered AGENT, AV, then OTHERS by first seen."""
+def _tracks(
+    path: Path, frame: dict[str, np.ndarray], float32: bool = False
+) -> tuple[np.ndarray, Tracks, str]:
+    """``(timestamps [T], tracks, city)``; tracks ordered AGENT, AV, then OTHERS by first seen.
+
+    `float32`: round positions to float32 values (the reference's cast).
+    """
     cities = pd.unique(frame["CITY_NAME"])
     if len(cities) != 1:
         raise SceneError(path, f"{len(cities)} cities in one sequence: {sorted(map(str, cities))}")
-    city = str(cities[0])
+    city = cities[0]
+    if not av1_map.is_city_code(city):
+        raise SceneError(
+            path,
+            f"CITY_NAME {city!r} is not a city code (PIT, MIA or three capital letters A-Z)",
+        )
+    city = str(city)
 
     ts = frame["TIMESTAMP"]
     grid, step = np.unique(ts, return_inverse=True)
@@ -263,6 +311,8 @@ def _tracks(path: Path, frame: dict[str, np.ndarray]) -> tuple[np.ndarray, Track
     positions = np.zeros((num_tracks, num_steps, 2), dtype=np.float64)
     positions[track, step, 0] = frame["X"]
     positions[track, step, 1] = frame["Y"]
+    if float32:
+        positions = positions.astype(np.float32).astype(np.float64)
 
     roles = track_role[perm]
     tracks = Tracks(

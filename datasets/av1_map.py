@@ -14,24 +14,48 @@ map folder and the city name. Per city (``PIT`` id 10314, ``MIA`` id 10316) the 
 
 Everything is in the city frame (metres). The ground-height raster is not read. Errors in any of
 these files raise :class:`MapError`, which names the file.
+
+The XML comes from outside, so it is parsed with ``defusedxml``: a file that declares an entity
+(an entity-expansion "billion laughs" bomb, or an external entity such as ``SYSTEM
+"file:///etc/passwd"``) is refused with a `MapError` before anything is expanded or fetched, and
+external DTDs are never read. City names must be `CITY_IDS` keys or three capital letters
+(:func:`is_city_code`) before they become part of a file name or glob pattern.
+
+Lane order: with a bbox table, lanes are in the table's row order (the rows of
+``halluc_bbox_table.npy`` as ``tableidx_to_laneid_map.json`` names them), which is the order in
+which argoverse-api's ``get_lane_ids_in_xy_bbox`` returns them to the reference preprocessing;
+without a table, by ascending lane id.
 """
 
 from __future__ import annotations
 
 import json
-import xml.etree.ElementTree as ET
+import re
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+from defusedxml import (
+    DefusedXmlException,
+    DTDForbidden,
+    EntitiesForbidden,
+    ExternalReferenceForbidden,
+)
+from defusedxml.ElementTree import ParseError, iterparse
 
 from trajbench.adapter import DatasetConfigError
 from trajbench.scene import DrivableRaster, LaneSegment, LaneType, TurnDirection
+
+if TYPE_CHECKING:
+    from xml.etree.ElementTree import Element
 
 #: the official city ids used in the map file names
 CITY_IDS: dict[str, int] = {"PIT": 10314, "MIA": 10316}
 #: half of the 3.8 m lane width used for the bounding-box fallback
 HALF_LANE_WIDTH = 1.9
+#: what a city name must look like (besides the `CITY_IDS` keys) to be used in a file name
+CITY_CODE = re.compile(r"[A-Z]{3}")
 
 _CACHE: dict[tuple[Path, str], Av1CityMap] = {}
 
@@ -56,13 +80,23 @@ class MapFiles:
     bbox_lane_ids: Path
 
 
+def is_city_code(city: object) -> bool:
+    """True for a city name that may go into a map file name: PIT, MIA or three letters A-Z."""
+    return isinstance(city, str) and (city in CITY_IDS or CITY_CODE.fullmatch(city) is not None)
+
+
 def map_files(map_dir: str | Path, city: str) -> MapFiles:
     """Expected paths of `city`'s map files in `map_dir`.
 
     Cities other than PIT and MIA are looked up by the pattern
-    ``pruned_argoverse_{CITY}_*_vector_map.xml`` (one match required).
+    ``pruned_argoverse_{CITY}_*_vector_map.xml`` (one match required). A `city` that is not a
+    city code (:func:`is_city_code`) is a `MapError` naming `map_dir`; no path is built from it.
     """
     map_dir = Path(map_dir)
+    if not is_city_code(city):
+        raise MapError(
+            map_dir, f"city {city!r} is not a city code (PIT, MIA or three capital letters A-Z)"
+        )
     city_id = CITY_IDS.get(city)
     if city_id is None:
         found = sorted(map_dir.glob(f"pruned_argoverse_{city}_*_vector_map.xml"))
@@ -85,11 +119,15 @@ def map_files(map_dir: str | Path, city: str) -> MapFiles:
 
 @dataclass(frozen=True, eq=False)
 class Av1CityMap:
-    """One city's lanes as a table sorted by lane id, plus the drivable raster (city frame).
+    """One city's lanes in query order, plus the drivable raster (city frame).
+
+    Query order is the bbox table's row order when the city has a table (argoverse-api's
+    ``get_lane_ids_in_xy_bbox`` order, which the reference preprocessing keeps), else ascending
+    lane id.
 
     Attributes:
         city: city name (``PIT`` / ``MIA``).
-        lane_ids: ``[L]`` int64 lane ids, ascending.
+        lane_ids: ``[L]`` int64 lane ids in query order.
         bboxes: ``[L, 4]`` float64 ``(xmin, ymin, xmax, ymax)`` of each lane's hallucinated polygon.
         lanes: ``[L]`` `LaneSegment`s in the same order (read-only centerlines ``[P, 2]``).
         raster: the drivable-area raster, or None when the city has no raster files.
@@ -106,19 +144,28 @@ class Av1CityMap:
     def lane_indices_in_bbox(
         self, xmin: float, ymin: float, xmax: float, ymax: float
     ) -> np.ndarray:
-        """``[K]`` ascending indices of lanes whose bbox overlaps the box (touching counts)."""
+        """``[K]`` ascending indices (query order) of lanes whose bbox overlaps the box (touching
+        counts)."""
         b = self.bboxes
         hit = (b[:, 0] <= xmax) & (b[:, 2] >= xmin) & (b[:, 1] <= ymax) & (b[:, 3] >= ymin)
         return np.flatnonzero(hit)
 
     def lanes_in_xy_bbox(self, x: float, y: float, radius: float) -> tuple[LaneSegment, ...]:
-        """Lanes (sorted by id) whose bbox overlaps the axis-aligned square ``(x, y) ± radius``."""
+        """Lanes whose bbox overlaps the axis-aligned square ``(x, y) ± radius``, in query order
+        (table rows, as argoverse-api returns them; by id without a table)."""
         idx = self.lane_indices_in_bbox(x - radius, y - radius, x + radius, y + radius)
         return tuple(self.lanes[i] for i in idx)
 
 
 def load_city_map(map_dir: str | Path, city: str) -> Av1CityMap:
-    """`city`'s map from `map_dir`, parsed on first use and cached for the process."""
+    """`city`'s map from `map_dir`, parsed on first use and cached for the process.
+
+    Raises `MapError` for a `city` that is not a city code (:func:`is_city_code`).
+    """
+    if not is_city_code(city):
+        raise MapError(
+            map_dir, f"city {city!r} is not a city code (PIT, MIA or three capital letters A-Z)"
+        )
     key = (Path(map_dir).resolve(), city)
     cached = _CACHE.get(key)
     if cached is None:
@@ -136,7 +183,9 @@ def _load(files: MapFiles, city: str) -> Av1CityMap:
         raise MapError(files.vector_map, f"vector map for city {city!r} not found")
     lane_ids, lanes = parse_vector_map(files.vector_map)
     if files.bbox_table.is_file() or files.bbox_lane_ids.is_file():
-        bboxes = _read_bbox_table(files, lane_ids)
+        order, bboxes = _read_bbox_table(files, lane_ids)
+        lane_ids = lane_ids[order]
+        lanes = tuple(lanes[i] for i in order)
         source = "table"
     else:
         bboxes = centerline_bboxes(lanes)
@@ -170,14 +219,16 @@ def parse_vector_map(path: str | Path) -> tuple[np.ndarray, tuple[LaneSegment, .
     """Parse an AV1 vector-map XML into ``lane_ids [L]`` (ascending) and their `LaneSegment`s.
 
     Centerlines are the ``nd`` nodes' ``(x, y)`` in order (``[P, 2]`` float64, read-only; heights
-    are dropped). Every lane is ``LaneType.VEHICLE`` with no boundaries or mark types.
+    are dropped). Every lane is ``LaneType.VEHICLE`` with no boundaries or mark types. The file is
+    read with ``defusedxml``: entity declarations (entity-expansion bombs, external entities) are
+    a `MapError`, and external DTDs are not fetched.
     """
     path = Path(path)
     node_ids: list[int] = []
     node_xy: list[tuple[float, float]] = []
     ways: list[_Way] = []
     try:
-        for _, elem in ET.iterparse(path, events=("end",)):
+        for _, elem in iterparse(path, events=("end",)):
             if elem.tag == "node":
                 node_ids.append(int(elem.attrib["id"]))
                 node_xy.append((float(elem.attrib["x"]), float(elem.attrib["y"])))
@@ -185,8 +236,10 @@ def parse_vector_map(path: str | Path) -> tuple[np.ndarray, tuple[LaneSegment, .
             elif elem.tag == "way":
                 ways.append(_parse_way(elem))
                 elem.clear()
-    except ET.ParseError as exc:
+    except ParseError as exc:
         raise MapError(path, f"malformed XML: {exc}") from None
+    except DefusedXmlException as exc:
+        raise MapError(path, _refusal(exc)) from None
     except KeyError as exc:
         raise MapError(path, f"element without attribute {exc}") from None
     except ValueError as exc:
@@ -200,7 +253,22 @@ def parse_vector_map(path: str | Path) -> tuple[np.ndarray, tuple[LaneSegment, .
     return _build_lanes(path, node_ids, node_xy, ways)
 
 
-def _parse_way(way: ET.Element) -> _Way:
+def _refusal(exc: DefusedXmlException) -> str:
+    """The reason a `MapError` gives for XML that defusedxml refused."""
+    if isinstance(exc, EntitiesForbidden):
+        where = f" (external: SYSTEM {exc.sysid!r})" if exc.sysid else ""
+        return (
+            f"refused: the XML declares entity {exc.name!r}{where}; entity declarations are not "
+            "allowed in a vector map (entity-expansion / external-entity protection)"
+        )
+    if isinstance(exc, ExternalReferenceForbidden):
+        return f"refused: the XML refers to the external resource {exc.sysid!r}"
+    if isinstance(exc, DTDForbidden):
+        return "refused: the XML has a DTD"
+    return f"refused: {exc}"
+
+
+def _parse_way(way: Element) -> _Way:
     """The parsed children of one ``way`` (tags by name, so child order does not matter)."""
     lane_id = int(way.attrib["lane_id"])
     refs: list[int] = []
@@ -327,8 +395,12 @@ def read_raster(mask_path: str | Path, se2_path: str | Path) -> DrivableRaster:
     return DrivableRaster(mask=mask, city_to_image=se2)
 
 
-def _read_bbox_table(files: MapFiles, lane_ids: np.ndarray) -> np.ndarray:
-    """``[L, 4]`` bboxes aligned with `lane_ids`, from the table and its index-to-lane-id json."""
+def _read_bbox_table(files: MapFiles, lane_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(order [L], bboxes [L, 4])`` from the table and its index-to-lane-id json.
+
+    Row ``r`` of the table is the lane ``lane_ids[order[r]]`` (`lane_ids` ascending): the table's
+    row order is the query order.
+    """
     table = _load_npy(files.bbox_table)
     if table.ndim != 2 or table.shape[1] != 4 or not np.issubdtype(table.dtype, np.number):
         raise MapError(files.bbox_table, f"expected a numeric [N, 4] table, got {table.shape}")
@@ -345,8 +417,9 @@ def _read_bbox_table(files: MapFiles, lane_ids: np.ndarray) -> np.ndarray:
         raise MapError(files.bbox_lane_ids, f'expected {{"index": lane_id}} json: {exc}') from None
     if sorted(rows.tolist()) != list(range(len(table))):
         raise MapError(files.bbox_lane_ids, f"keys must be the table rows 0..{len(table) - 1}")
-    order = np.argsort(ids, kind="stable")
-    if not np.array_equal(ids[order], lane_ids):
+    row_ids = np.empty(len(table), dtype=np.int64)
+    row_ids[rows] = ids
+    if not np.array_equal(np.sort(row_ids), lane_ids):
         missing = np.setdiff1d(lane_ids, ids)
         extra = np.setdiff1d(ids, lane_ids)
         raise MapError(
@@ -354,4 +427,4 @@ def _read_bbox_table(files: MapFiles, lane_ids: np.ndarray) -> np.ndarray:
             f"lane ids differ from the vector map ({len(missing)} lanes without a bbox, "
             f"{len(extra)} unknown or repeated; e.g. {(missing.tolist() + extra.tolist())[:3]})",
         )
-    return table[rows[order]]
+    return np.searchsorted(lane_ids, row_ids), table

@@ -21,6 +21,8 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
+from trajbench.config_fields import check_fields
+
 log = logging.getLogger(__name__)
 
 
@@ -33,16 +35,26 @@ class Entry:
     config: type | None
     description: str
     origin: str
+    #: the registry's kind ("predictor", "dataset"): names the flag in messages
+    kind: str = ""
 
     def build(self, config: Any = None, **overrides: Any) -> Any:
-        """Call the factory with `config` (or the config class's defaults updated by overrides)."""
+        """Call the factory with `config` (or the config class's defaults updated by overrides,
+        each checked against its field type first: `trajbench.config_fields.check_fields`)."""
         if self.config is None:
             return self.factory(**overrides)
         if config is None:
-            config = self.config(**overrides)
+            config = self.config(**self.check(overrides))
         elif overrides:
             raise TypeError("give either a config object or keyword overrides, not both")
         return self.factory(config)
+
+    def check(self, overrides: dict[str, Any]) -> dict[str, Any]:
+        """`overrides` checked against this entry's config class (names and types)."""
+        if self.config is None:
+            return dict(overrides)
+        flag = "--option" if self.kind == "dataset" else "--set"
+        return check_fields(self.config, overrides, flag, f"{self.kind} {self.name}".strip())
 
 
 class Registry:
@@ -80,7 +92,8 @@ class Registry:
         if existing is not None and existing.factory is not factory:
             raise ValueError(f"{self.kind} {name!r} is already registered by {existing.origin}")
         text = description or next(iter((factory.__doc__ or "").strip().splitlines()), "")
-        entry = Entry(name, factory, config, text.strip(), origin or factory.__module__)
+        entry = Entry(name, factory, config, text.strip(), origin or factory.__module__,
+                      self.kind)
         self._entries[name] = entry
         return entry
 

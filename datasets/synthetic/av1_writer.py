@@ -5,7 +5,9 @@ road networks (`roads.build_network`, each within a disk of radius `REACH` aroun
 centre, randomly rotated), laid out in one city frame; every sequence is placed on one tile. Map
 files of a city (PIT 10314, MIA 10316), written into ``map_files/``:
 
-- ``pruned_argoverse_{CITY}_{ID}_vector_map.xml``: nodes (centerline points) and ways (lanes);
+- ``pruned_argoverse_{CITY}_{ID}_vector_map.xml``: nodes (centerline points, 2-D: ``id``, ``x``,
+  ``y`` and no ``height``, like the released maps; argoverse-api's loader makes 3-D centerlines
+  from nodes with heights) and ways (lanes), every node before the ways that use it;
 - ``{CITY}_{ID}_driveable_area_mat_2019_05_28.npy``: uint8 ``[H, W]`` 1 m raster, ``[row, col]``;
 - ``{CITY}_{ID}_npyimage_to_city_se2_2019_05_28.npy``: float64 ``[3, 3]``, pure translation,
   ``[col, row, 1] = M @ [x, y, 1]`` (city to image, as argoverse-api applies it);
@@ -94,7 +96,7 @@ def _npy(arr: np.ndarray) -> bytes:
 
 
 def vector_map_xml(nets: tuple[RoadNetwork, ...]) -> str:
-    """The ``ArgoverseVectorMap`` XML of all lanes of `nets` (centerline points as nodes)."""
+    """The ``ArgoverseVectorMap`` XML of all lanes of `nets` (centerline points as 2-D nodes)."""
     nodes: list[str] = []
     ways: list[str] = []
     node_id = 0
@@ -102,7 +104,7 @@ def vector_map_xml(nets: tuple[RoadNetwork, ...]) -> str:
         for lane in net.lanes.values():
             refs = []
             for x, y in np.round(lane.centerline, 2).tolist():
-                nodes.append(f'  <node id="{node_id}" x="{x!r}" y="{y!r}" height="0.0"/>')
+                nodes.append(f'  <node id="{node_id}" x="{x!r}" y="{y!r}"/>')
                 refs.append(f'    <nd ref="{node_id}"/>')
                 node_id += 1
             tags = [

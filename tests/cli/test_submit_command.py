@@ -69,6 +69,74 @@ def test_refusals_name_scenario_and_track(av2_root, val, tmp_path, capsys):
             str(av2_root), "--split", "val", "--no-progress"]
     capsys.readouterr()
     assert main(argv) == 2
-    assert f"scenario {sid}: scenario has no prediction" in capsys.readouterr().err
-    assert main(argv + ["--partial"]) == 0
-    assert '"n": 18' in capsys.readouterr().out
+    assert capsys.readouterr().err == (
+        f"error: {out} does not cover {av2_root / 'val'}: 1 of the split's 19 scenario(s) have "
+        f"no prediction ({sid}) (--allow-partial scores the scenarios both hold and lists the "
+        f"rest)\n")
+    assert main(argv + ["--partial"]) == 0  # the deprecated alias of --allow-partial
+    captured = capsys.readouterr()
+    assert '"n": 18' in captured.out and "note: partial score (--allow-partial)" in captured.out
+    assert captured.err == "warning: --partial is deprecated; use --allow-partial\n"
+
+
+#: the keys of a score that must not depend on whether a store or its submission was scored
+SAME = ("protocol", "num_scenarios", "num_tracks", "k", "metrics", "breakdowns", "omitted",
+        "non_finite_tracks", "missing", "per_scenario", "coverage", "ground_truth_failures")
+
+
+def _both(capsys, tmp_path, store_file, sub_file, root, *extra):
+    """``score --predictions`` and ``score --submission`` of the same content: (exit code,
+    stderr with the source path replaced, result JSON or None) of each."""
+    out = []
+    for flag, path in (("--predictions", store_file), ("--submission", sub_file)):
+        dest = tmp_path / f"{path.stem}{flag}.json"
+        dest.unlink(missing_ok=True)
+        code = main(["score", flag, str(path), "--dataset", "av2", "--root", str(root),
+                     "--split", "val", "--no-progress", "--json", str(dest), *extra])
+        err = capsys.readouterr().err.replace(str(path), "SOURCE")
+        out.append((code, err, json.loads(dest.read_text()) if dest.exists() else None))
+    return out
+
+
+@pytest.fixture(scope="module")
+def fewer_root(av2_root, tmp_path_factory):
+    """A root whose val split holds only the first 10 of the 19 sample scenarios (links)."""
+    root = tmp_path_factory.mktemp("fewer")
+    (root / "val").mkdir()
+    for scenario in sorted((av2_root / "val").iterdir())[:10]:
+        (root / "val" / scenario.name).symlink_to(scenario.resolve(), target_is_directory=True)
+    return root
+
+
+def test_store_and_submission_scores_agree(av2_root, fewer_root, val, tmp_path, capsys):
+    gt, store = val
+    ids = store.scenarios()
+    scored = np.flatnonzero(store.categories == 2)[0]
+    cases = {  # name: (store, submit --multi-world, score arguments, root)
+        "complete": (store, False, [], av2_root),
+        "complete-multi": (store, True, ["--protocol", "av2_multi"], av2_root),
+        "missing-scenario": (store.take(store.scenario_ids != ids[4]), False, [], av2_root),
+        "missing-scored-track": (store.take(np.arange(len(store)) != scored), True,
+                                 ["--protocol", "av2_multi"], av2_root),
+        "extra-scenarios": (store, False, [], fewer_root),
+    }
+    for name, (content, multi, extra, root) in cases.items():
+        store_file = content.write(tmp_path / f"{name}.parquet")
+        sub_file = tmp_path / f"{name}-sub.parquet"
+        assert main(["submit", "--predictions", str(store_file), "--format", "av2", "--out",
+                     str(sub_file)] + (["--multi-world"] if multi else [])) == 0, name
+        capsys.readouterr()
+        strict = _both(capsys, tmp_path, store_file, sub_file, root, *extra)
+        partial = _both(capsys, tmp_path, store_file, sub_file, root, "--allow-partial", *extra)
+        (code, _, by_store), (code2, _, by_file) = partial
+        assert code == code2 == 0, name
+        assert {k: by_store[k] for k in SAME} == {k: by_file[k] for k in SAME}, name
+        if name.startswith("complete"):
+            assert strict[0][0] == strict[1][0] == 0 and by_store["coverage"]["complete"], name
+            assert strict[0][2]["metrics"] == strict[1][2]["metrics"] == by_store["metrics"]
+        else:  # the same refusal, word for word
+            assert strict[0][:2] == strict[1][:2] and strict[0][0] == 2, (name, strict)
+            assert strict[0][1].startswith("error: SOURCE does not cover "), name
+            assert not by_store["coverage"]["complete"], name
+    assert partial[0][2]["coverage"]["extra_scenarios"] == ids[10:].tolist()
+    assert partial[1][2]["submission"]["extra_scenarios"] == ids[10:].tolist()

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import functools
+import os
+import sys
+
 import numpy as np
 import pytest
 import torch
@@ -74,3 +78,26 @@ def test_dataset_mirrors_deterministically(av2_root, tmp_path):
     assert [aug[j][0]["mirrored"] for j in range(len(aug))] != flags
     batches = list(make_loader(plain, batch_size=8, num_workers=0))
     assert [b.batch_size[0] for b in batches] == [8, 8, 3]
+
+
+def _mark_worker(folder: str, worker_id: int) -> None:
+    import ctypes
+    import os
+    from pathlib import Path
+
+    signal = ctypes.c_int(-1)
+    ctypes.CDLL(None).prctl(2, ctypes.byref(signal), 0, 0, 0)  # PR_GET_PDEATHSIG
+    (Path(folder) / f"worker-{worker_id}").write_text(f"{os.getpid()} {signal.value}")
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="prctl is Linux's")
+def test_loader_workers_die_with_the_parent_and_keep_a_callers_init(av2_root, tmp_path):
+    import signal
+
+    report = preprocess(Av2Adapter(), av2_root, "val", tmp_path, limit=2, progress=False)
+    loader = make_loader(SceneDataset(report.cache_dir), batch_size=1, num_workers=1,
+                         with_rpe=False,
+                         worker_init_fn=functools.partial(_mark_worker, str(tmp_path)))
+    assert len(list(loader)) == 2
+    pid, sig = (tmp_path / "worker-0").read_text().split()
+    assert int(pid) != os.getpid() and int(sig) == signal.SIGKILL

@@ -157,6 +157,32 @@ def test_registry_builds_the_adapter(tmp_path: Path) -> None:
     assert other.fingerprint() != adapter.fingerprint()
     with pytest.raises(ValueError, match="map_radius"):
         Av1Adapter(map_radius=-1)
+    assert adapter.reference_float32 is False
+    f32 = entry.build(reference_float32=True)
+    assert f32.reference_float32 is True and f32.fingerprint() == adapter.fingerprint() + ":f32"
+    with pytest.raises(ValueError, match="reference_float32 must be true or false, got 'yes'"):
+        Av1Adapter(reference_float32="yes")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="reference_float32"):
+        entry.build(reference_float32="yes")
+
+
+def test_reference_float32_rounds_positions_only(real_files: list[Path]) -> None:
+    """``reference_float32=true``: positions become float32 values (the reference's cast), moved
+    by at most half a float32 step; nothing else changes."""
+    plain, cast = Av1Adapter(), Av1Adapter(reference_float32=True)
+    moved = 0
+    for path in real_files:
+        a, b = plain.load(path, "val"), cast.load(path, "val")
+        pa, pb = a.tracks.positions, b.tracks.positions
+        assert pb.dtype == np.float64
+        np.testing.assert_array_equal(pb, pa.astype(np.float32).astype(np.float64))
+        half_step = np.spacing(np.abs(pa).astype(np.float32)).astype(np.float64) / 2
+        assert np.all(np.abs(pb - pa) <= half_step)
+        moved += int((pb != pa)[a.tracks.valid].any())
+        assert a.tracks.ids == b.tracks.ids and a.meta == b.meta
+        np.testing.assert_array_equal(a.tracks.valid, b.tracks.valid)
+        np.testing.assert_array_equal(a.timestamps, b.timestamps)
+    assert moved == len(real_files)  # the released CSVs carry more than float32 precision
 
 
 # --- with a map ------------------------------------------------------------------------------
@@ -178,8 +204,8 @@ def test_lanes_around_the_agent(tmp_path: Path, sample_csv: Path, av1_map_writer
     av1_map_writer(tmp_path, lanes, city=city, city_id=city_id, raster=(mask, se2))
     scene = Av1Adapter(map_dir=tmp_path, map_radius=20.0).load(sample_csv, "val")
     assert scene.meta.map_available
-    assert scene.map.lane_ids == [3, 7, 8]
-    assert scene.map.lanes[1].successors == (8,)
+    assert scene.map.lane_ids == [3, 8, 7]  # the bbox table's row order (written reversed)
+    assert scene.map.lanes[2].successors == (8,)
     assert scene.map.raster is not None
     assert scene.map.raster.is_drivable(np.array([[ox, oy], [ox + 3, oy]])).tolist() == [
         True,
@@ -252,6 +278,12 @@ def _mutations(df: pd.DataFrame) -> dict[str, tuple[object, str]]:
         ),
         "no_av": (df[df["OBJECT_TYPE"] != "AV"], "no AV track"),
         "two_cities": (df.assign(CITY_NAME=np.where(agent, "MIA", "PIT")), "2 cities"),
+        "city_path": (
+            df.assign(CITY_NAME="../../x"),
+            "CITY_NAME '../../x' is not a city code (PIT, MIA or three capital letters A-Z)",
+        ),
+        "city_lowercase": (df.assign(CITY_NAME="pit"), "CITY_NAME 'pit' is not a city code"),
+        "city_empty": (df.assign(CITY_NAME=""), "column CITY_NAME: empty value at line 2"),
         "mixed_types": (mixed, f"track {other_id!r} has several OBJECT_TYPEs"),
         "empty_track_id": (
             df.assign(TRACK_ID=np.where(agent, "", df["TRACK_ID"])),
@@ -280,6 +312,9 @@ CASES = [
     "av_gap",
     "no_av",
     "two_cities",
+    "city_path",
+    "city_lowercase",
+    "city_empty",
     "mixed_types",
     "empty_track_id",
     "ragged",

@@ -49,6 +49,8 @@ LANES = [
     {"id": 500, "centerline": [(5000.0, 5000.0), (5010.0, 5000.0)]},
 ]
 IN_TABLE_QUERY = [99, 101, 102, 103, 104, 200, 202, 300, 400]
+#: the writer's table rows are the lanes in reverse order: lanes come back in that (row) order
+TABLE_ORDER = [lane["id"] for lane in reversed(LANES)]
 MASK = (np.arange(30 * 40).reshape(30, 40) % 7 < 3).astype(np.uint8)  # [H=30, W=40]
 SE2 = np.array([[1.0, 0.0, 985.0], [0.0, 1.0, 1980.0], [0.0, 0.0, 1.0]])
 
@@ -70,8 +72,8 @@ def test_parsed_fields_equal_what_was_written(city_dir: Path) -> None:
     city = load_city_map(city_dir, "PIT")
     by_id = {lane["id"]: lane for lane in LANES}
     assert city.city == "PIT"
-    assert city.lane_ids.tolist() == sorted(by_id)
-    assert [lane.id for lane in city.lanes] == sorted(by_id)
+    assert city.lane_ids.tolist() == TABLE_ORDER
+    assert [lane.id for lane in city.lanes] == TABLE_ORDER
     for lane in city.lanes:
         spec = by_id[lane.id]
         np.testing.assert_array_equal(lane.centerline, np.asarray(spec["centerline"]))
@@ -86,10 +88,11 @@ def test_parsed_fields_equal_what_was_written(city_dir: Path) -> None:
         assert lane.successors == tuple(spec.get("succ", ()))
         assert lane.left_boundary is None and lane.right_boundary is None
         assert lane.left_mark is None and lane.right_mark is None
-    # the table rows were written in reverse order; they come back aligned with the lane ids
+    # the table rows were written in reverse order; lanes and bboxes come back in row order
     assert city.bbox_source == "table"
     lane_101 = city.bboxes[city.lane_ids.tolist().index(101)]
     np.testing.assert_allclose(lane_101, [997.5, 1997.5, 1022.5, 2003.5])
+    np.testing.assert_allclose(city.bboxes[-1], lane_101)
 
 
 def test_centerlines_are_read_only(city_dir: Path) -> None:
@@ -101,7 +104,9 @@ def test_centerlines_are_read_only(city_dir: Path) -> None:
 def test_bbox_query_returns_exactly_the_overlapping_lanes(city_dir: Path) -> None:
     city = load_city_map(city_dir, "PIT")
     lanes = city.lanes_in_xy_bbox(*ORIGIN, RADIUS)
-    assert [lane.id for lane in lanes] == IN_TABLE_QUERY
+    # in table-row order (argoverse-api's get_lane_ids_in_xy_bbox), not sorted by id
+    assert [lane.id for lane in lanes] == [i for i in TABLE_ORDER if i in IN_TABLE_QUERY]
+    assert [lane.id for lane in lanes] == [400, 300, 202, 200, 99, 104, 103, 102, 101]
     # independent brute force over the written geometry (table margin 2.5 m)
     expected = []
     for lane in sorted(LANES, key=lambda spec: spec["id"]):
@@ -154,6 +159,46 @@ def test_fallback_bboxes_without_table(tmp_path: Path, av1_map_writer) -> None:
     assert ids == [99, 101, 102, 103, 104, 400]
 
 
+def test_lanes_follow_a_shuffled_table_not_the_ids(tmp_path: Path, av1_map_writer) -> None:
+    """A table whose rows are neither id-sorted nor in XML order, with its json keys written out
+    of order: lanes, bboxes and query results follow the rows (json key = row index)."""
+    paths = av1_map_writer(tmp_path, LANES)
+    by_id = {lane["id"]: np.asarray(lane["centerline"]) for lane in LANES}
+    rows = [202, 99, 500, 104, 400, 101, 301, 103, 200, 300, 102, 201]
+    table = np.asarray([[*(by_id[i].min(0) - 2.5), *(by_id[i].max(0) + 2.5)] for i in rows])
+    np.save(paths["table"], table)
+    keys = [5, 0, 11, 3, 7, 1, 9, 2, 10, 4, 8, 6]  # json key order differs from the row order
+    paths["json"].write_text("{" + ", ".join(f'"{k}": {rows[k]}' for k in keys) + "}")
+    city = load_city_map(tmp_path, "PIT")
+    assert city.lane_ids.tolist() == rows and [lane.id for lane in city.lanes] == rows
+    np.testing.assert_array_equal(city.bboxes, table)
+    for lane in city.lanes:
+        np.testing.assert_array_equal(lane.centerline, by_id[lane.id])
+    got = [lane.id for lane in city.lanes_in_xy_bbox(*ORIGIN, RADIUS)]
+    assert got == [202, 99, 104, 400, 101, 103, 200, 300, 102]
+    assert sorted(got) == IN_TABLE_QUERY
+    # without a table: ascending lane id
+    paths["table"].unlink()
+    paths["json"].unlink()
+    av1_map.clear_cache()
+    assert load_city_map(tmp_path, "PIT").lane_ids.tolist() == sorted(by_id)
+
+
+def test_city_names_are_codes_before_they_become_paths(tmp_path: Path, av1_map_writer) -> None:
+    av1_map_writer(tmp_path / "maps", LANES[:2])
+    (tmp_path / "pruned_argoverse_PIT_10314_vector_map.xml").write_text("<ArgoverseVectorMap/>")
+    for bad in ("../../x", "PIT/../..", "pit", "", "PI*", "P[I]T", "PITT", "PIT\n"):
+        with pytest.raises(MapError) as info:
+            load_city_map(tmp_path / "maps", bad)
+        assert str(info.value) == (
+            f"{tmp_path / 'maps'}: city {bad!r} is not a city code "
+            "(PIT, MIA or three capital letters A-Z)"
+        )
+        with pytest.raises(MapError):
+            map_files(tmp_path / "maps", bad)
+    assert load_city_map(tmp_path / "maps", "PIT").lane_ids.tolist() == [102, 101]
+
+
 def test_cache_returns_the_same_object(city_dir: Path) -> None:
     first = load_city_map(city_dir, "PIT")
     assert load_city_map(str(city_dir) + "/", "PIT") is first
@@ -164,7 +209,7 @@ def test_cache_returns_the_same_object(city_dir: Path) -> None:
 def test_other_city_found_by_pattern(tmp_path: Path, av1_map_writer) -> None:
     av1_map_writer(tmp_path, LANES[:3], city="MIA", city_id=10316)
     av1_map_writer(tmp_path, LANES[3:5], city="XYZ", city_id=42)
-    assert load_city_map(tmp_path, "MIA").lane_ids.tolist() == [101, 102, 103]
+    assert load_city_map(tmp_path, "MIA").lane_ids.tolist() == [103, 102, 101]  # table rows
     assert map_files(tmp_path, "XYZ").vector_map.name == "pruned_argoverse_XYZ_42_vector_map.xml"
     assert load_city_map(tmp_path, "XYZ").lane_ids.tolist() == [99, 104]
 
@@ -202,6 +247,33 @@ def test_malformed_xml(tmp_path: Path, text: str, reason: str) -> None:
     path = tmp_path / "map.xml"
     path.write_text(text)
     _raises(path, reason, parse_vector_map, path)
+
+
+BOMB = """<?xml version="1.0"?>
+<!DOCTYPE ArgoverseVectorMap [
+  <!ENTITY a "aaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaa">
+  <!ENTITY b "&a;&a;&a;&a;&a;&a;&a;&a;&a;&a;&a;&a;&a;&a;&a;&a;&a;&a;&a;&a;">
+  <!ENTITY c "&b;&b;&b;&b;&b;&b;&b;&b;&b;&b;&b;&b;&b;&b;&b;&b;&b;&b;&b;&b;">
+]>
+<ArgoverseVectorMap><node id="1" x="0" y="0"/><way lane_id="&c;"/></ArgoverseVectorMap>
+"""
+EXTERNAL = """<?xml version="1.0"?>
+<!DOCTYPE ArgoverseVectorMap [<!ENTITY secret SYSTEM "file:///etc/passwd">]>
+<ArgoverseVectorMap><node id="1" x="0" y="0"/><way lane_id="&secret;"/></ArgoverseVectorMap>
+"""
+
+
+@pytest.mark.parametrize(
+    ("text", "reason"),
+    [
+        (BOMB, "refused: the XML declares entity 'a'; entity declarations are not allowed"),
+        (EXTERNAL, "refused: the XML declares entity 'secret' (external: SYSTEM "),
+    ],
+)
+def test_entities_are_refused(tmp_path: Path, av1_map_writer, text: str, reason: str) -> None:
+    paths = av1_map_writer(tmp_path, LANES[:2])
+    paths["xml"].write_text(text)
+    _raises(paths["xml"], reason, load_city_map, tmp_path, "PIT")
 
 
 def _edit_xml(paths: dict[str, Path], old: str, new: str) -> None:

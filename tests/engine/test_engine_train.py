@@ -143,5 +143,7 @@ def test_layout_mismatch_is_refused_with_the_sizes_to_set(engine_data):
 
 
 def test_unknown_predictor_option_is_refused(engine_data):
-    with pytest.raises(ValueError, match="bad --set"):
+    with pytest.raises(ValueError, match="--set no_such_field: unknown key; valid keys: "):
         _spec(engine_data, overrides={"no_such_field": 1})
+    with pytest.raises(ValueError, match="--set tau='abc': expected float, got str"):
+        _spec(engine_data, overrides={"tau": "abc"})

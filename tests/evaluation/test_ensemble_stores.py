@@ -89,3 +89,48 @@ def test_oracle_and_ensemble_on_synthetic(synth_gt):
         oracle.trajs, order[..., None, None], 1), atol=1e-9)
     np.testing.assert_allclose(twice.probs.sum(1), 1.0, atol=1e-12)
     assert score_store(twice, gt, "av1")["metrics"]["min_fde_k6"] == pytest.approx(0, abs=1e-9)
+
+
+def _nan_row(store: PredictionStore, row: int, step: int = 10) -> PredictionStore:
+    trajs = store.trajs.copy()
+    trajs[row, :, step] = np.nan  # not the endpoint: k-means on endpoints would not notice
+    return PredictionStore(store.scenario_ids, store.track_ids, store.categories, trajs,
+                           store.probs, store.provenance)
+
+
+def test_non_finite_members_are_refused_or_dropped(av2_gt):
+    a, b = noisy_store(av2_gt, seed=1), noisy_store(av2_gt, seed=2)
+    row = 7
+    bad = _nan_row(b, row)
+    sid, tid = a.scenario_ids[row], a.track_ids[row]
+    with pytest.raises(ValueError) as info:
+        ensemble_stores([a, bad], names=["A", "B"])
+    assert str(info.value) == (
+        f"B: scenario {sid}, track {tid}: non-finite trajectory (mode 0, step 10) (1 track(s) "
+        f"of this store); refusing to ensemble it (--drop-non-finite / drop_non_finite=True "
+        f"leaves such candidates out)")
+
+    both, dropped = ensemble_stores([a, b]), ensemble_stores([a, bad], drop_non_finite=True)
+    assert np.isfinite(dropped.trajs).all()
+    others = np.arange(len(a)) != row
+    assert dropped.trajs[others].tobytes() == both.trajs[others].tobytes()
+    alone = ensemble_stores([a.take([row]), a.take([row])])  # = a's own modes, sorted
+    np.testing.assert_allclose(dropped.trajs[row], alone.trajs[0], atol=1e-9)
+    np.testing.assert_allclose(dropped.probs[row], alone.probs[0], atol=1e-12)
+    assert dropped.provenance.extra["dropped_non_finite"] == {
+        "candidates": 1, "modes": K, "tracks": 1, "scenarios": 1, "by_member": [0, 1]}
+    assert "dropped_non_finite" not in both.provenance.extra
+
+    worlds = ensemble_stores([a, bad], multi_world=True, drop_non_finite=True)
+    rows = np.flatnonzero(a.scenario_ids == sid)
+    info_w = worlds.provenance.extra["dropped_non_finite"]
+    assert info_w["candidates"] == info_w["tracks"] == len(rows) and info_w["scenarios"] == 1
+    solo = ensemble_stores([a.take(rows), a.take(rows)], multi_world=True)
+    np.testing.assert_allclose(worlds.trajs[rows], solo.trajs, atol=1e-9)
+    rest = ~np.isin(a.scenario_ids, [sid])
+    full = ensemble_stores([a, b], multi_world=True)
+    assert worlds.trajs[rest].tobytes() == full.trajs[rest].tobytes()
+
+    with pytest.raises(ValueError, match=f"scenario {sid}, track {tid}: every store's "
+                                         f"prediction is non-finite"):
+        ensemble_stores([_nan_row(a, row), bad], drop_non_finite=True)

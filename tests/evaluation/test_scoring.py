@@ -12,7 +12,7 @@ from stores import noisy_store, oracle_store
 from trajbench.data.batch import SceneDataset, collate_scenes
 from trajbench.data.preprocess import preprocess
 from trajbench.datasets.synthetic_source import SyntheticAdapter
-from trajbench.evaluation.scoring import score_store
+from trajbench.evaluation.scoring import CoverageError, score_split, score_store, score_summary
 from trajbench.evaluation.store import PredictionStore, Provenance
 from trajbench.forecast import forecast_to_city
 from trajbench.metrics import displacement_metrics, hardest_subsets, world_metrics
@@ -211,3 +211,124 @@ def test_chunking_changes_no_result(av2_gt, monkeypatch):
     whole = score_store(a, av2_gt, "av2_multi")
     monkeypatch.setattr(scoring, "WORLD_CHUNK", 4)
     assert score_store(a, av2_gt, "av2_multi")["per_scenario"] == whole["per_scenario"]
+
+
+# --- non-finite predictions ------------------------------------------------------------------
+
+
+def _with_nan(store: PredictionStore, row: int, modes=slice(None), step=slice(None)):
+    trajs = store.trajs.copy()
+    trajs[row, modes, step] = np.nan
+    return PredictionStore(store.scenario_ids, store.track_ids, store.categories, trajs,
+                           store.probs, store.provenance)
+
+
+def test_non_finite_predictions_are_counted_per_metric(av2_gt):
+    from trajbench.evaluation.results import dumps_strict
+
+    store = oracle_store(av2_gt)
+    focal = np.flatnonzero(store.categories == TrackCategory.FOCAL)
+    broken = _with_nan(store, focal[4])  # every mode of one focal track
+    res = score_store(broken, av2_gt, "av2")
+    m, counts = res["metrics"], res["non_finite_tracks"]
+    assert m["n"] == 19 and m["min_fde_k6"] == np.inf and m["miss_k6"] == 1 / 19
+    assert counts["min_fde_k6"] == counts["min_ade_k1"] == counts["brier_min_fde_k6"] == 1
+    assert counts["miss_k6"] == 0  # a miss, a finite value
+    sid, tid = str(store.scenario_ids[focal[4]]), str(store.track_ids[focal[4]])
+    assert res["non_finite_predictions"] == {"tracks": 1, "first": [[sid, tid]]}
+    assert "NaN" not in dumps_strict(res) and "Infinity" not in dumps_strict(res)
+
+    # a NaN in the least probable mode only: it never wins, no metric is infinite
+    low = int(np.argmin(store.probs[focal[4]]))
+    quiet = score_store(_with_nan(store, focal[4], modes=low), av2_gt, "av2")
+    assert quiet["metrics"]["min_fde_k6"] == 0.0 and not any(quiet["non_finite_tracks"].values())
+    assert quiet["non_finite_predictions"]["tracks"] == 1
+
+    scored = np.flatnonzero(store.categories == TrackCategory.SCORED)[0]
+    worlds = score_store(_with_nan(store, scored), av2_gt, "av2_multi", k=(6,))
+    assert worlds["non_finite_tracks"]["avg_min_fde_k6"] == 1
+    assert worlds["metrics"]["avg_min_fde_k6"] == np.inf
+    assert worlds["non_finite_predictions"]["first"] == [[str(store.scenario_ids[scored]),
+                                                          str(store.track_ids[scored])]]
+
+
+def test_score_summary_is_strict_and_names_the_broken_tracks(av2_gt):
+    store = oracle_store(av2_gt)
+    focal = np.flatnonzero(store.categories == TrackCategory.FOCAL)
+    res = score_store(_with_nan(store, focal[0], step=-1), av2_gt, "av2", k=(6,))
+    text = score_summary(res)
+    head, note = text.rsplit("\n", 1)
+    top = json.loads(head, parse_constant=_refuse)
+    assert top["protocol"] == "av2" and top["min_fde_k6"] is None and top["n"] == 19
+    sid, tid = store.scenario_ids[focal[0]], store.track_ids[focal[0]]
+    infinite = ", ".join(f"{k} 1" for k in res["non_finite_tracks"]
+                         if k not in ("miss_k6", "p_miss_k6"))  # a miss is finite
+    assert note == (
+        f"note: 1 scored track(s) have non-finite predictions (scenario {sid} track {tid}); by "
+        f"the official convention a non-finite mode never wins and a track without a finite kept "
+        f"mode gets infinite errors (and a miss); infinite per metric (non_finite_tracks): "
+        f"{infinite}; those means are infinite, null in the JSON")
+    assert score_summary(score_store(store, av2_gt, "av2")).count("note:") == 0
+
+
+def _refuse(token: str):
+    raise AssertionError(f"non-strict JSON token {token}")
+
+
+# --- split-level scoring ---------------------------------------------------------------------
+
+
+def test_score_split_is_exact_about_what_it_scores(av2_root, av2_gt):
+    from trajbench.datasets.argoverse2 import Av2Adapter
+
+    adapter, val = Av2Adapter(), str(av2_root / "val")
+    store = noisy_store(av2_gt, seed=3)
+    full = score_split(store, adapter, av2_root, progress=False)
+    assert full["coverage"]["complete"] and full["metrics"] == score_store(
+        store, av2_gt, "av2")["metrics"]
+    assert full["ground_truth_failures"] == []
+
+    ids = store.scenarios()
+    gone = store.select(scenario_ids=ids[2:])
+    with pytest.raises(CoverageError) as info:
+        score_split(gone, adapter, av2_root, source="S", progress=False)
+    assert str(info.value) == (
+        f"S does not cover {val}: 2 of the split's 19 scenario(s) have no prediction "
+        f"({ids[0]}, {ids[1]}) (--allow-partial scores the scenarios both hold and lists the "
+        f"rest)")
+    part = score_split(gone, adapter, av2_root, allow_partial=True, progress=False)
+    assert part["num_scenarios"] == part["metrics"]["n"] == 17
+    assert part["coverage"]["missing_scenarios"] == ids[:2].tolist()
+    assert not part["coverage"]["complete"]
+    assert "note: partial score (--allow-partial): 17 scenario(s) scored; 2 of the split's 19 " \
+           "scenario(s) have no prediction" in score_summary(part)
+
+    extra = PredictionStore.concat([store, _renamed(store.select(scenario_ids=ids[:1]), "zz")])
+    with pytest.raises(CoverageError, match=r"1 of its 20 scenario\(s\) are not in the split "
+                                            r"\(zz\)"):
+        score_split(extra, adapter, av2_root, progress=False)
+    assert score_split(extra, adapter, av2_root, allow_partial=True, progress=False)[
+        "metrics"] == full["metrics"]
+
+    scored = np.flatnonzero(store.categories == TrackCategory.SCORED)[0]
+    no_scored = store.take(np.arange(len(store)) != scored)
+    assert score_split(no_scored, adapter, av2_root, progress=False)["coverage"]["complete"]
+    with pytest.raises(CoverageError) as info:
+        score_split(no_scored, adapter, av2_root, "val", "av2_multi", source="S",
+                    progress=False)
+    assert str(info.value) == (
+        f"S does not cover {val}: 1 scored track(s) have no prediction (scenario "
+        f"{store.scenario_ids[scored]} track {store.track_ids[scored]}) (--allow-partial scores "
+        f"the scenarios both hold and lists the rest)")
+
+    with pytest.raises(CoverageError, match="holds predictions for split 'val' .*not 'test'"):
+        score_split(store, adapter, av2_root, "test", source="S", progress=False)
+    with pytest.raises(CoverageError, match=r"none of the 19 scenario\(s\) of S .* is a "
+                                            r"scenario of .*test \(1 scenario\(s\)\)"):
+        score_split(store, adapter, av2_root, "test", source="S", allow_partial=True,
+                    progress=False)
+
+
+def _renamed(store: PredictionStore, sid: str) -> PredictionStore:
+    return PredictionStore(np.full(len(store), sid), store.track_ids, store.categories,
+                           store.trajs, store.probs, store.provenance)

@@ -235,3 +235,38 @@ def test_match_pairs_codes_are_consistent():
     assert predictions.match_pairs(have, wanted).tolist() == [2, -1, 1, -1]
     a, b = predictions.pair_codes(have, (have[0][::-1], have[1][::-1]))
     assert a.tolist() == b[::-1].tolist() and len(set(a.tolist())) == 3
+
+
+def _with_probs(store: PredictionStore, probs: np.ndarray) -> pa.Table:
+    """The store's Arrow table with its probabilities replaced (no validation)."""
+    table = store.to_arrow()
+    col = pa.FixedSizeListArray.from_arrays(pa.array(probs.reshape(-1)), store.num_modes)
+    return table.set_column(table.schema.get_field_index("probs"), "probs", col)
+
+
+def test_bad_probabilities_name_the_first_row_and_can_be_read_as_broken(tmp_path):
+    st = _store()
+    probs = st.probs.copy()
+    probs[2, 1], probs[4, 0] = np.inf, np.nan  # rows (20, a) and (20, c)
+    with pytest.raises(ValueError) as info:
+        PredictionStore(st.scenario_ids, st.track_ids, st.categories, st.trajs, probs,
+                        st.provenance)
+    want = np.round(probs[2], 6).tolist()
+    assert str(info.value) == (f"probs must be finite and >= 0: 2 row(s) are not, e.g. "
+                               f"scenario 20, track a: {want}")
+    path = tmp_path / "inf.parquet"
+    pq.write_table(_with_probs(st, probs), path)
+    with pytest.raises(StoreError, match=r"inf\.parquet: corrupt prediction store \(probs must "
+                                         r"be finite and >= 0: 2 row\(s\) are not, e\.g\. "
+                                         r"scenario 20, track a"):
+        PredictionStore.read(path)
+    broken = PredictionStore.read(path, non_finite_probs="broken")
+    assert broken.provenance.extra["non_finite_probs_rows"] == 2
+    assert np.isnan(broken.trajs[[2, 4]]).all() and (broken.probs[[2, 4]] == 0).all()
+    keep = [0, 1, 3, 5]
+    np.testing.assert_array_equal(broken.trajs[keep], st.trajs[keep])
+    np.testing.assert_array_equal(broken.probs[keep], st.probs[keep])
+    assert PredictionStore.read(path.parent / "inf.parquet", "broken").keys().tolist() == \
+        st.keys().tolist()
+    with pytest.raises(ValueError, match="non_finite_probs"):
+        PredictionStore.read(path, non_finite_probs="drop")

@@ -23,7 +23,7 @@ TWO_ROWS = TableSpec(name="two_rows", title="Two rows", kind="rows", split="val"
 
 
 def _setup(tmp_path: Path) -> ReproduceSetup:
-    return ReproduceSetup(scale=TINY, workdir=tmp_path / "work", results_dir=tmp_path / "res",
+    return ReproduceSetup(scale=TINY, workdir=tmp_path / "work", results=tmp_path / "res",
                           progress=False)
 
 

@@ -27,7 +27,7 @@ def workdir(tmp_path_factory) -> Path:
 
 
 def _setup(workdir: Path, **kw) -> ReproduceSetup:
-    return ReproduceSetup(scale=TINY, workdir=workdir / "work", results_dir=workdir / "results",
+    return ReproduceSetup(scale=TINY, workdir=workdir / "work", results=workdir / "results",
                           progress=False, **kw)
 
 

@@ -299,3 +299,29 @@ def test_reader_refuses_bad_files(tmp_path):
         _frame(rows).to_parquet(tmp_path / name)
         with pytest.raises(SubmissionError, match=message.replace("[", r"\[").replace("]", r"\]")):
             submission_to_store(tmp_path / name, "av2", "val")
+
+
+def test_local_scoring_of_a_partial_file(av2_root, base, tmp_path):
+    from trajbench.evaluation.scoring import CoverageError
+    from trajbench.submission.local import score_submission
+
+    sid = base.scenarios()[5]
+    part = base.take(base.scenario_ids != sid)
+    out = tmp_path / "part.parquet"
+    write_submission(part, out, "av2")  # no dataset: the store's rows as they are
+    with pytest.raises(CoverageError, match=rf"1 of the split's 19 scenario\(s\) have no "
+                                            rf"prediction \({sid}\)"):
+        score_submission(out, "av2", av2_root, "val", progress=False)
+    res = score_submission(out, "av2", av2_root, "val", allow_partial=True, progress=False)
+    assert res["num_scenarios"] == 18 and res["submission"]["missing_scenarios"] == [sid]
+    assert res["metrics"] == score_store(part, _truth(av2_root), "av2",
+                                         allow_missing=True)["metrics"]
+    with pytest.warns(DeprecationWarning, match="allow_partial"):
+        old = score_submission(out, "av2", av2_root, "val", partial=True, progress=False)
+    assert old["metrics"] == res["metrics"]
+
+
+def _truth(root):
+    from trajbench.evaluation.ground_truth import load_ground_truth
+
+    return load_ground_truth(Av2Adapter(), root, "val", progress=False)[0]

@@ -10,7 +10,6 @@ finished scenario: a re-run with the same settings resumes), and prints a table.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 from pathlib import Path
@@ -89,6 +88,7 @@ def _policy(args: argparse.Namespace) -> tuple[Any, dict[str, Any], dict[str, An
 def cmd_closed_loop(args: argparse.Namespace) -> int:
     import torch
 
+    from trajbench.evaluation.results import dumps_strict
     from trajbench.io import atomic_write_text, stable_digest
     from trajbench.registry import build_adapter
     from trajbench.sim.env import SimConfig
@@ -121,7 +121,7 @@ def cmd_closed_loop(args: argparse.Namespace) -> int:
     for r in result["scenarios"]:
         r.pop("histograms", None)
     path = out / "closed_loop.json"
-    atomic_write_text(path, json.dumps(result, indent=1, default=float))
+    atomic_write_text(path, dumps_strict(result, indent=1))  # no NaN / Infinity tokens
     print(format_table(result))
     if result["failures"]:
         print(f"{len(result['failures'])} scenario(s) skipped (listed in the JSON)")

@@ -67,17 +67,28 @@ def cmd_preprocess(args: argparse.Namespace) -> int:
                         workers=args.workers, shard_size=args.shard_size, limit=args.limit,
                         progress=not args.no_progress, dataset_name=args.dataset)
     print(report.summary())
+    where = f"split {args.split!r} under {args.root}"
+    if report.total == 0:
+        print(f"error: {where}: no scenario files found", file=sys.stderr)
+        return 2
+    if report.succeeded == 0:
+        print(f"error: {where}: none of the {report.total} scenario(s) could be preprocessed "
+              f"({report.failed} failed)", file=sys.stderr)
+        return 2
+    if args.strict and report.failed:
+        print(f"error: {where}: {report.failed} of {report.total} scenario(s) failed "
+              "(--strict)", file=sys.stderr)
+        return 2
     return 0
 
 
-def _inspect_adapter(path: Path, dataset: str | None, map_dir: str | None):
+def _inspect_adapter(path: Path, dataset: str | None, options: dict):
     """The registry's adapter for `path` (``--dataset``, or the first that handles the file)."""
     if path.is_dir():
         found = sorted(path.glob("scenario_*.parquet"))
         if not found:
             raise ValueError(f"{path}: no scenario_*.parquet in this folder")
         path = found[0]
-    options = {"map_dir": map_dir} if map_dir else {}
     names = [dataset] if dataset else [e.name for e in DATASETS]
     for name in names:
         try:
@@ -143,7 +154,7 @@ def cmd_inspect(args: argparse.Namespace) -> int:
 
     from trajbench.scene import SceneError
 
-    adapter, path = _inspect_adapter(Path(args.path), args.dataset, args.map_dir)
+    adapter, path = _inspect_adapter(Path(args.path), args.dataset, adapter_options(args))
     split = args.split or _guess_split(path, adapter.name)
     try:
         scene = adapter.load(path, split)
@@ -241,7 +252,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("preprocess", help="compute features into a sharded, resumable cache",
                        description="Featurise every scenario of a split (parallel, resumable: "
                                    "re-run the same command after an interruption). Bad "
-                                   "scenarios are reported and skipped.")
+                                   "scenarios are reported and skipped; the exit status is 2 "
+                                   "when none succeeded (or, with --strict, when any failed).")
     p.add_argument("--dataset", required=True, help="registry name: av2, av1, synthetic, ...")
     p.add_argument("--root", required=True, help="dataset root (contains the split folders)")
     p.add_argument("--split", required=True)
@@ -249,11 +261,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--shard-size", type=int, default=128)
     p.add_argument("--limit", type=int, default=None, help="only the first N scenarios")
-    p.add_argument("--map-dir", default=None, help="AV1 map_files folder (av1 only)")
+    p.add_argument("--map-dir", default=None,
+                   help="deprecated alias of --option map_dir=DIR (AV1 map_files folder)")
     p.add_argument("--layout", choices=("av1", "av2"), default=None,
                    help="feature layout (default: the dataset's)")
     add_set_argument(p, "FeatureConfig field")
     add_option_argument(p)
+    p.add_argument("--strict", action="store_true",
+                   help="exit with status 2 when any scenario failed (default: only when none "
+                        "succeeded); the cache is written either way")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_preprocess)
 
@@ -266,7 +282,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--split", default=None, help="default: from the path (train/val/test)")
     p.add_argument("--dataset", default=None,
                    help="registry name (default: the first registered dataset that reads PATH)")
-    p.add_argument("--map-dir", default=None, help="AV1 map_files folder")
+    add_option_argument(p)
+    p.add_argument("--map-dir", default=None, help=argparse.SUPPRESS)  # deprecated alias
     p.set_defaults(func=cmd_inspect)
 
     p = sub.add_parser("import-checkpoint", help="import an authors' DGFNet checkpoint",

@@ -4,7 +4,6 @@ store or a challenge submission against ground truth) and ``ensemble`` (K-means 
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 from trajbench.cli.options import (
@@ -63,61 +62,70 @@ def cmd_eval(args: argparse.Namespace) -> int:
     result = evaluate(eval_request(args))
     print(f"predictions: {result.store_path}")
     if result.metrics is not None:
-        print(json.dumps(result.metrics.metrics, indent=1, default=float))
+        from trajbench.evaluation.scoring import score_summary
+
+        print(score_summary(result.metrics.protocol_scores()))
         skipped = result.metrics.skipped_scenarios
         if skipped:
             print(f"note: {len(skipped)} scenario(s) of the split could not be preprocessed "
                   f"and are not scored (listed in metrics.json)")
+        failures = result.metrics.ground_truth_failures
+        if failures:
+            print(f"note: the ground truth of {len(failures)} scenario(s) could not be read; "
+                  f"they are not scored (listed in metrics.json)")
         print(f"metrics: {result.metrics_path}")
     return 0
 
 
 def cmd_score(args: argparse.Namespace) -> int:
-    from trajbench.evaluation.ground_truth import load_ground_truth
-    from trajbench.evaluation.scoring import score_store
+    from trajbench.evaluation.scoring import score_split, score_summary
     from trajbench.evaluation.store import PredictionStore
     from trajbench.registry import build_adapter
 
     if args.submission:
         return _score_submission(args)
     if args.partial:
-        raise ValueError("--partial applies to --submission only")
-    store = PredictionStore.read(store_path(args.predictions))
+        raise ValueError("--partial applies to --submission only (and is deprecated): use "
+                         "--allow-partial")
+    path = store_path(args.predictions)
+    store = PredictionStore.read(path)
     adapter = build_adapter(args.dataset, adapter_options(args))
-    split = args.split or store.provenance.split
-    truth, failures = load_ground_truth(adapter, Path(args.root), split,
-                                        scenario_ids=list(store.scenarios()),
-                                        progress=not args.no_progress)
-    protocol = args.protocol or (
-        "av1" if adapter.data_format(Path(args.root), split) == "av1" else "av2")
-    result = score_store(store, truth, protocol=protocol)
-    result["ground_truth_failures"] = failures
+    result = score_split(store, adapter, Path(args.root), args.split, args.protocol,
+                         allow_partial=args.allow_partial, source=str(path),
+                         progress=not args.no_progress)
     _write_json(args.json, result)
-    print(json.dumps({"protocol": protocol, **result["metrics"]}, indent=1, default=float))
+    print(score_summary(result))
     return 0
 
 
 def _score_submission(args: argparse.Namespace) -> int:
     """``score --submission``: an AV2 parquet / AV1 h5 challenge file against ground truth."""
+    import sys
+
+    from trajbench.evaluation.scoring import score_summary
     from trajbench.submission.local import score_submission
 
     if not args.split:
         raise ValueError("--split is required with --submission (a submission file does not "
                          "record its split)")
+    if args.partial:
+        print("warning: --partial is deprecated; use --allow-partial", file=sys.stderr)
     result = score_submission(args.submission, args.dataset, Path(args.root), args.split,
-                              adapter_options(args), args.protocol, partial=args.partial,
+                              adapter_options(args), args.protocol,
+                              allow_partial=args.allow_partial or args.partial,
                               progress=not args.no_progress)
     _write_json(args.json, result)
-    print(json.dumps({"protocol": result["protocol"], **result["metrics"]}, indent=1,
-                     default=float))
+    print(score_summary(result))
     return 0
 
 
 def _write_json(path: str | None, result: dict) -> None:
+    """Write `result` as strict JSON (no NaN / Infinity: null, listed under non_finite_values)."""
     if path:
+        from trajbench.evaluation.results import dumps_strict
         from trajbench.io import atomic_write_text
 
-        atomic_write_text(Path(path), json.dumps(result, indent=1, default=float))
+        atomic_write_text(Path(path), dumps_strict(result, indent=1))
         print(f"wrote {path}")
 
 
@@ -125,14 +133,25 @@ def cmd_ensemble(args: argparse.Namespace) -> int:
     from trajbench.evaluation.ensemble_stores import ensemble_stores
     from trajbench.evaluation.store import PredictionStore
 
-    stores = [PredictionStore.read(store_path(p)) for p in args.predictions]
+    paths = [store_path(p) for p in args.predictions]
+    probs = "broken" if args.drop_non_finite else "raise"
+    stores = [PredictionStore.read(p, non_finite_probs=probs) for p in paths]
     if len(stores) < 2:
         raise ValueError("--predictions: an ensemble needs at least two prediction stores")
-    merged = ensemble_stores(stores, k=args.k, seed=args.seed, multi_world=args.multi_world)
+    merged = ensemble_stores(stores, k=args.k, seed=args.seed, multi_world=args.multi_world,
+                             drop_non_finite=args.drop_non_finite,
+                             names=[str(p) for p in paths])
     out = store_path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     merged.write(out)
-    print(f"ensemble of {len(stores)} stores ({len(merged)} tracks): {out}")
+    dropped = merged.provenance.extra.get("dropped_non_finite")
+    note = ""
+    if dropped is not None:
+        where = (f"{dropped['scenarios']} scenario(s), {dropped['tracks']} track(s)"
+                 if args.multi_world else f"{dropped['tracks']} track(s)")
+        note = (f"; dropped {dropped['candidates']} non-finite candidate set(s) "
+                f"({dropped['modes']} modes) in {where}")
+    print(f"ensemble of {len(stores)} stores ({len(merged)} tracks{note}): {out}")
     return 0
 
 
@@ -163,8 +182,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     what = p.add_mutually_exclusive_group(required=True)
     what.add_argument("--predictions", help="a store (.parquet or its folder)")
     what.add_argument("--submission", help="an AV2 .parquet / AV1 .h5 challenge submission")
+    p.add_argument("--allow-partial", action="store_true",
+                   help="score the scenarios that the predictions and the split both hold and "
+                        "list the missing / extra ids (default: any difference is an error)")
     p.add_argument("--partial", action="store_true",
-                   help="--submission: score a file that covers only part of the split")
+                   help="deprecated alias of --allow-partial (--submission only)")
     p.add_argument("--dataset", required=True)
     p.add_argument("--root", required=True)
     p.add_argument("--split", help="default: the store's split (required with --submission)")
@@ -183,4 +205,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--multi-world", action="store_true",
                    help="cluster whole AV2 worlds (all scored tracks jointly)")
+    p.add_argument("--drop-non-finite", action="store_true",
+                   help="leave out a store's candidates for a track (its worlds of a scenario "
+                        "with --multi-world) when they hold non-finite trajectories or "
+                        "probabilities (default: refuse such stores)")
     p.set_defaults(func=cmd_ensemble)

@@ -11,7 +11,7 @@ from trajbench.cli.options import add_option_argument, parse_assignments
 def _setup(args: argparse.Namespace):
     """The `ReproduceSetup` of the options shared by ``reproduce`` and ``compare``."""
     from trajbench.experiments.reproduce import ReproduceSetup
-    from trajbench.experiments.specs import LEADERBOARDS, SCALES
+    from trajbench.experiments.specs import SCALES
 
     scale = SCALES[args.scale].with_(
         epochs=args.epochs, batch_size=args.batch_size, synthetic_train=args.train_scenes,
@@ -20,7 +20,7 @@ def _setup(args: argparse.Namespace):
     return ReproduceSetup(
         dataset=args.dataset, root=Path(args.root) if args.root else None,
         options=parse_assignments(args.option, "--option"), scale=scale, seeds=args.seeds,
-        workdir=Path(args.workdir), results_dir=Path(args.results or LEADERBOARDS / "results"),
+        workdir=Path(args.workdir), results=Path(args.results) if args.results else None,
         progress=not args.no_progress,
     )
 
@@ -84,7 +84,7 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scale", default="smoke", choices=("smoke", "small", "paper"))
     p.add_argument("--seeds", type=int, help="seeds per learned row (default: the table's)")
     p.add_argument("--workdir", default="trajbench-work", help="runs, caches and data")
-    p.add_argument("--results", help="results folder (default: leaderboards/results)")
+    p.add_argument("--results", help="results folder (default: WORKDIR/results)")
     p.add_argument("--epochs", type=int, help="override the scale's epochs")
     p.add_argument("--batch-size", type=int, help="override the scale's batch size")
     p.add_argument("--train-scenes", type=int, help="override the synthetic train size")
@@ -111,7 +111,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "reproduce", help="train and evaluate every row of a paper table, write the table",
         description="Runs every pending job of TABLE (resumable), then writes "
-                    "leaderboards/results/<table>-<dataset>-<scale>.md and .json. With no "
+                    "WORKDIR/results/<table>-<dataset>-<scale>.md and .json. With no "
                     "arguments: the ablation table on the synthetic default at smoke scale.")
     p.add_argument("table", nargs="?", default="ablation")
     p.add_argument("--list", action="store_true", help="list the tables and what each needs")
@@ -121,7 +121,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "compare", help="your predictors beside DGFNet and the baselines (same protocol)",
         description="Trains and evaluates every predictor (resumable), then writes "
-                    "leaderboards/results/compare-<dataset>-<scale>.md and .json: accuracy, "
+                    "WORKDIR/results/compare-<dataset>-<scale>.md and .json: accuracy, "
                     "parameters, batch-1 latency, and breakdowns by difficulty.")
     p.add_argument("--predictors", nargs="+", required=True, help="registry names")
     p.add_argument("--no-defaults", action="store_true",

@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import sys
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -107,10 +108,17 @@ def add_set_argument(p: argparse.ArgumentParser, what: str = "predictor config")
 
 
 def adapter_options(args: argparse.Namespace) -> dict[str, Any]:
-    """The adapter options of a command: ``--option`` pairs plus ``--map-dir`` where offered."""
+    """The adapter options of a command: ``--option`` pairs, plus the deprecated ``--map-dir``
+    alias of ``--option map_dir=DIR`` where a command still offers it."""
     options = parse_assignments(args.option, "--option")
-    if getattr(args, "map_dir", None):
-        options["map_dir"] = args.map_dir
+    map_dir = getattr(args, "map_dir", None)
+    if map_dir:
+        if "map_dir" in options and options["map_dir"] != map_dir:
+            raise UsageError(f"--map-dir {map_dir} and --option map_dir={options['map_dir']} "
+                             "disagree; give --option map_dir=DIR only")
+        print("note: --map-dir is deprecated; use --option map_dir=DIR (as every command "
+              "takes it)", file=sys.stderr)
+        options["map_dir"] = map_dir
     return options
 
 

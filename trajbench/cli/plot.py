@@ -131,7 +131,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = plot_sub.add_parser("efficiency", help="params vs accuracy of an efficiency table",
                             description="The params-vs-accuracy figure of an efficiency "
                                         "table's JSON (trajbench reproduce efficiency writes "
-                                        "leaderboards/results/efficiency-<dataset>-<scale>."
+                                        "WORKDIR/results/efficiency-<dataset>-<scale>."
                                         "json).")
     p.add_argument("--table", required=True, help="the table's .json")
     p.add_argument("--out", required=True, help="output .png")

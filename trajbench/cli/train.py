@@ -26,7 +26,9 @@ examples:
 outputs in RUN_DIR: config.json (spec + run id), log.jsonl (per step and per epoch), last.pt,
 best.pt (lowest val brier-minFDE, K=6), epoch_XXX.pt (20/40/60/80 %), val_last.json /
 val_best.json (per-scenario focal metrics), metrics.json and DONE. Re-running the same command
-resumes an interrupted run from last.pt and does nothing for a finished one.
+resumes an interrupted run from last.pt (or, when last.pt is damaged, from the newest checkpoint
+that loads, and says which) and does nothing for a finished one. Epochs are numbered from 0 in
+every file.
 """
 
 _DEFAULTS = TrainRequest(predictor="", dataset="", root=Path(), seed=0, out=Path())
@@ -89,10 +91,13 @@ def cmd_train(args: argparse.Namespace) -> int:
     print(f"run {result.run_id} ({state}): {result.run_dir}")
     if m.get("best"):
         best = m["best"]
-        print(f"  best epoch {m['best_epoch'] + 1}: brier-minFDE(6) {best['brier_min_fde_k6']:.4f}"
+        print(f"  best epoch {m['best_epoch']} of 0-{m['epochs'] - 1} (numbered from 0, as in "
+              f"metrics.json and log.jsonl): brier-minFDE(6) {best['brier_min_fde_k6']:.4f}"
               f"  minFDE(6) {best['min_fde_k6']:.4f}  minADE(6) {best['min_ade_k6']:.4f}"
               f"  MR(6) {best['miss_k6']:.4f}  (n={best['n']})")
-    print(f"  wrote {result.run_dir / 'config.json'}, log.jsonl, last.pt, best.pt, metrics.json")
+    if not result.skipped:
+        print(f"  wrote {result.run_dir / 'config.json'}, log.jsonl, last.pt, best.pt, "
+              "metrics.json")
     if args.json:
         json.dump({k: v for k, v in m.items() if k != "history"}, sys.stdout, indent=2)
         print()

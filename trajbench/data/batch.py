@@ -22,7 +22,7 @@ edge count of each lane-graph relation):
 from __future__ import annotations
 
 import functools
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +32,7 @@ from tensordict import TensorDict
 from torch.utils.data import DataLoader, Dataset
 
 from trajbench.data.cache import FeatureCache
+from trajbench.data.preprocess import die_with_parent
 from trajbench.features.augment import MirrorMode, mirror
 from trajbench.features.builder import assemble
 from trajbench.features.rpe import relative_pose_encoding
@@ -135,13 +136,29 @@ def collate_scenes(samples: Sequence[Sample], with_rpe: bool = True) -> TensorDi
     return td
 
 
+def worker_init(worker_id: int, then: Callable[[int], None] | None = None) -> None:
+    """DataLoader ``worker_init_fn``: the worker dies with its parent process
+    (`trajbench.data.preprocess.die_with_parent`), then `then` (a caller's own init) runs."""
+    die_with_parent()
+    if then is not None:
+        then(worker_id)
+
+
+def worker_init_fn(then: Callable[[int], None] | None = None) -> Callable[[int], None]:
+    """A picklable ``worker_init_fn`` for a `DataLoader` (see `worker_init`)."""
+    return functools.partial(worker_init, then=then)
+
+
 def make_loader(dataset: SceneDataset, batch_size: int, shuffle: bool = False,
                 num_workers: int = 0, with_rpe: bool = True, seed: int = 0,
                 **kwargs: Any) -> DataLoader:
-    """A `DataLoader` over `dataset` that yields padded `TensorDict` batches."""
+    """A `DataLoader` over `dataset` that yields padded `TensorDict` batches. Its worker
+    processes (``num_workers > 0``) die with the parent (`worker_init`); a ``worker_init_fn``
+    given in `kwargs` runs after that."""
     if kwargs.get("persistent_workers") and dataset.mirror_mode is not None:
         raise ValueError("persistent_workers would freeze the augmentation epoch; leave it off")
     generator = torch.Generator().manual_seed(seed)
+    kwargs["worker_init_fn"] = worker_init_fn(kwargs.get("worker_init_fn"))
     return DataLoader(dataset, batch_size=batch_size, shuffle=shuffle, num_workers=num_workers,
                       collate_fn=functools.partial(collate_scenes, with_rpe=with_rpe),
                       generator=generator, **kwargs)

@@ -16,7 +16,9 @@ A shard holds up to ``shard_size`` consecutive scenario files: for every feature
 scenes' arrays concatenated along axis 0 (``a/k``) and their lengths (``n/k``); its JSON
 metadata lists the input files, the scenes' string metadata and the files that failed with the
 reason. Shards are written to a temporary name and renamed, so a killed run
-leaves only complete shards, and a re-run skips every shard whose input files match.
+leaves only complete shards, and a re-run skips every shard whose input files match. A shard's
+bytes depend only on its content (`save_safetensors`: canonical header), so two runs over the
+same files give byte-identical shards.
 """
 
 from __future__ import annotations
@@ -28,7 +30,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from safetensors.numpy import save_file
 
 import trajbench
 from trajbench.features.config import FeatureConfig
@@ -95,12 +96,47 @@ def write_shard(
     }
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = temp_path(path)
-    save_file(tensors, str(tmp), metadata=metadata)
+    save_safetensors(tensors, tmp, metadata)
     durable_replace(tmp, path)
 
 
 _DTYPES = {"F64": np.float64, "F32": np.float32, "F16": np.float16, "I64": np.int64,
            "I32": np.int32, "I16": np.int16, "I8": np.int8, "U8": np.uint8, "BOOL": np.bool_}
+_DTYPE_CODES = {np.dtype(t): code for code, t in _DTYPES.items()}
+
+
+def save_safetensors(tensors: dict[str, np.ndarray], path: Path,
+                     metadata: dict[str, str]) -> None:
+    """Write a safetensors file whose bytes depend only on the arguments.
+
+    The safetensors library writes its ``__metadata__`` table in hash-map order, which changes
+    from process to process; here the header is canonical JSON: ``__metadata__`` first with
+    sorted keys, then the tensors ordered by (item size descending, name), so that each tensor
+    stays aligned as in the library's files; no whitespace, padded with spaces to 8 bytes. The
+    data are little-endian and C-contiguous. Any safetensors reader (and `ShardReader`) reads it.
+    """
+    arrays = {}
+    for name, value in tensors.items():
+        arr = np.asarray(value)
+        dtype = arr.dtype.newbyteorder("<") if arr.dtype.byteorder == ">" else arr.dtype
+        if dtype not in _DTYPE_CODES:
+            raise TypeError(f"{name}: dtype {arr.dtype} cannot be stored in a shard")
+        arrays[name] = np.ascontiguousarray(arr, dtype=dtype)
+    order = sorted(arrays, key=lambda k: (-arrays[k].dtype.itemsize, k))
+    header: dict[str, Any] = {"__metadata__": {k: str(metadata[k]) for k in sorted(metadata)}}
+    offset = 0
+    for name in order:
+        arr = arrays[name]
+        header[name] = {"dtype": _DTYPE_CODES[arr.dtype], "shape": list(arr.shape),
+                        "data_offsets": [offset, offset + arr.nbytes]}
+        offset += arr.nbytes
+    blob = json.dumps(header, separators=(",", ":")).encode()
+    blob += b" " * (-len(blob) % 8)
+    with open(path, "wb") as f:
+        f.write(len(blob).to_bytes(8, "little"))
+        f.write(blob)
+        for name in order:
+            f.write(arrays[name].tobytes())
 
 
 def _read_header(path: Path) -> dict[str, Any]:

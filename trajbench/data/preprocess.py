@@ -7,15 +7,20 @@ is recorded in its shard with the file and the reason and skipped; the run conti
 set-up (`DatasetConfigError` such as a missing AV1 map, `OSError`, `MemoryError`) stops the run
 without writing the shard, so that the resumed run retries it. Re-running with the same
 arguments skips every shard already written, so a run killed at any point (even ``kill -9``)
-resumes where it stopped. ``index.json`` is written last and marks the cache complete.
+resumes where it stopped. ``index.json`` is written last and marks the cache complete. Worker
+processes die with the parent (`die_with_parent`): a killed run leaves no orphans writing on.
 """
 
 from __future__ import annotations
 
+import ctypes
 import json
 import logging
 import multiprocessing
 import os
+import signal
+import sys
+import threading
 import time
 from collections import Counter
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -41,6 +46,45 @@ from trajbench.io import atomic_write_text, remove_stale_temp_files
 from trajbench.scene import SceneError
 
 log = logging.getLogger(__name__)
+
+#: ``prctl`` option: the signal a process gets when its parent thread dies (Linux)
+PR_SET_PDEATHSIG = 1
+
+
+def die_with_parent(parent_pid: int | None = None, poll_seconds: float = 1.0) -> None:
+    """Make this (worker) process end when its parent dies, even by ``kill -9``.
+
+    Called first thing in a worker (the preprocess pool's initializer, the DataLoader's
+    ``worker_init_fn``). On Linux ``prctl(PR_SET_PDEATHSIG, SIGKILL)``: the kernel kills the
+    worker when the parent (strictly: the parent thread that started it) exits. Elsewhere, or
+    when prctl fails, a daemon thread polls ``os.getppid()`` every `poll_seconds` and exits the
+    process when it changes. `parent_pid`: the pid the worker must have as parent (a parent that
+    died before this call is caught too); None: the current parent.
+    """
+    expected = os.getppid() if parent_pid is None else parent_pid
+    if _set_parent_death_signal(signal.SIGKILL):
+        if os.getppid() != expected:  # the parent died before prctl took effect
+            os._exit(1)
+        return
+    threading.Thread(target=_watch_parent, args=(expected, poll_seconds), daemon=True,
+                     name="trajbench-parent-watchdog").start()
+
+
+def _set_parent_death_signal(sig: int) -> bool:
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        return int(libc.prctl(PR_SET_PDEATHSIG, int(sig), 0, 0, 0)) == 0
+    except (OSError, AttributeError):
+        return False
+
+
+def _watch_parent(parent_pid: int, poll_seconds: float) -> None:
+    while True:
+        if os.getppid() != parent_pid:
+            os._exit(1)
+        time.sleep(poll_seconds)
 
 
 @dataclass
@@ -162,7 +206,8 @@ def preprocess(
             bar.set_postfix(failed=len(fails))
     else:
         ctx = multiprocessing.get_context("fork" if os.name == "posix" else "spawn")
-        pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx)
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
+                                   initializer=die_with_parent, initargs=(os.getpid(),))
         try:
             futures = {pool.submit(_process_shard, adapter, chunks[i], split, config,
                                    str(shard_path(cache_dir, i))): i for i in todo}

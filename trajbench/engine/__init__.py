@@ -18,7 +18,8 @@ from typing import Any
 _EXPORTS = {
     "TrainRequest": "requests", "EvalRequest": "requests",
     "train": "api", "evaluate": "api", "resolve_train": "api",
-    "RunSpec": "runs", "RunInfo": "runs", "find_run": "runs", "is_done": "runs",
+    "RunSpec": "runs", "RunInfo": "runs", "CheckpointError": "runs", "find_run": "runs",
+    "is_done": "runs",
     "load_model": "runs", "make_spec": "runs", "run_hash": "runs",
     "PolylineLR": "schedule", "ValSchedule": "schedule",
     "TrainResult": "loop", "train_run": "loop", "EvalResult": "predict",

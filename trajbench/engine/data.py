@@ -19,7 +19,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from trajbench.adapter import DatasetAdapter
-from trajbench.data.batch import SceneDataset, collate_scenes
+from trajbench.data.batch import SceneDataset, collate_scenes, worker_init_fn
 from trajbench.data.preprocess import PreprocessReport, preprocess
 from trajbench.features.config import FeatureConfig
 from trajbench.io import stable_digest
@@ -119,6 +119,8 @@ def val_batches(n: int, batch_size: int, world_size: int = 1, rank: int = 0) -> 
 
 def loader(dataset: SceneDataset, batches: list[list[int]], with_rpe: bool,
            num_workers: int = 0) -> DataLoader:
-    """A `DataLoader` yielding padded `TensorDict` batches for fixed index lists."""
+    """A `DataLoader` yielding padded `TensorDict` batches for fixed index lists; its worker
+    processes die with the parent, even when it is killed (`trajbench.data.batch.worker_init`)."""
     return DataLoader(dataset, batch_sampler=batches, num_workers=num_workers,
-                      collate_fn=functools.partial(collate_scenes, with_rpe=with_rpe))
+                      collate_fn=functools.partial(collate_scenes, with_rpe=with_rpe),
+                      worker_init_fn=worker_init_fn())

@@ -13,11 +13,16 @@ One call of `train_run` runs (or resumes, or skips) the run described by a `RunS
 4. rank 0 writes ``best.pt`` (when improved), then ``last.pt``, then the milestone copy, each
    atomically; a kill at any moment resumes from the last complete epoch, and the log is cut
    back to that epoch.
+
+Resume: from ``last.pt``; when it does not load (damaged, another run's), from the newest
+checkpoint of the run that does (`trajbench.engine.runs.find_resume_checkpoint`), said in a
+printed line, a log record and the ``resumed_from`` entry of the next epoch line of the log.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import math
 import random
 import time
@@ -39,6 +44,7 @@ from trajbench.engine.runs import (
     check_run_dir,
     clear_run_dir,
     copy_durable,
+    find_resume_checkpoint,
     is_done,
     load_checkpoint,
     read_config,
@@ -54,6 +60,7 @@ from trajbench.forecast import Predictor
 from trajbench.io import atomic_write_text, remove_stale_temp_files
 from trajbench.registry import build_adapter
 
+logger = logging.getLogger(__name__)
 
 @dataclass
 class TrainResult:
@@ -154,6 +161,53 @@ def _prepare_data(spec: RunSpec, cache_root: Path, info: dist.DistInfo,
     return {k: Path(v) for k, v in dirs.items()}
 
 
+def _resume(run_dir: Path, run_id: str, info: dist.DistInfo
+            ) -> tuple[dict[str, Any], dict[str, Any]] | None:
+    """The checkpoint to resume from as ``(record, state)``, or None to start at epoch 0.
+
+    Rank 0 picks it (`find_resume_checkpoint`: ``last.pt``, else the newest checkpoint of the
+    run that loads), says which one (a printed line and a ``trajbench.engine.loop`` log record,
+    and the same for every checkpoint that did not load, with the reason) and tells the other
+    ranks, which load the same file.
+    ``record`` goes into the first epoch line of ``log.jsonl`` as ``resumed_from``.
+    """
+    record: dict[str, Any] | None = None
+    state: dict[str, Any] | None = None
+    if info.is_main:
+        point = find_resume_checkpoint(run_dir, run_id)
+        for path, reason in point.rejected:
+            _say(logging.WARNING, f"checkpoint {path} not used: {reason}")
+        if point.restored_best is not None:
+            _say(logging.WARNING, f"restored {run_dir / 'best.pt'} from {point.restored_best} "
+                                  "(a checkpoint of the same epoch)")
+        state = point.state
+        if state is not None and point.path is not None:
+            record = {"checkpoint": point.path.name, "epoch": int(state["epoch"]),
+                      "fallback": point.fallback,
+                      "rejected": [{"file": p.name, "reason": r} for p, r in point.rejected]}
+            how = "falling back to" if point.fallback else "resuming from"
+            _say(logging.WARNING if point.fallback else logging.INFO,
+                 f"run {run_id}: {how} {point.path} ({state['epoch']} epochs done)")
+        elif point.rejected:
+            _say(logging.WARNING, f"run {run_id}: no checkpoint of this run loads; starting "
+                                  "from epoch 0")
+    record = dist.broadcast_object(info, record)
+    if record is None:
+        return None
+    if state is None:  # another rank: the file rank 0 chose
+        state = load_checkpoint(run_dir / record["checkpoint"], run_id)
+    return record, state
+
+
+def _say(level: int, message: str) -> None:
+    """`message` as a printed line and as a log record of this module's logger. Without any
+    logging handler (the CLI sets none up) the record is not emitted: Python's last-resort
+    handler would only print the line a second time, on stderr."""
+    print(message, flush=True)
+    if logger.hasHandlers():
+        logger.log(level, message)
+
+
 def _finish(run_dir: Path, spec: RunSpec, state: TrainState, seconds: float) -> dict:
     history = state.history
     final = next((h for h in reversed(history) if h.get("val")), None)
@@ -213,6 +267,8 @@ class TrainContext:
     board: Any
     show: bool
     milestones: set[int]
+    #: where the run resumed (`_resume`), written into the next epoch line of the log once
+    resumed_from: dict[str, Any] | None = None
 
 
 def train_run(spec: RunSpec, run_dir: str | Path, *, workdir: str | Path | None = None,
@@ -288,11 +344,9 @@ def _train(spec: RunSpec, run_dir: Path, workdir: Path, cache_root: Path | None,
     optimizer = torch.optim.Adam(model.parameters(), lr=lr_at(0), betas=tuple(opt["betas"]),
                                  weight_decay=opt["weight_decay"])
     state = TrainState()
-    last = run_dir / "last.pt"
-    if last.is_file():
-        ckpt = load_checkpoint(last)
-        if ckpt.get("run_id") != run_id:
-            raise ValueError(f"{last} belongs to run {ckpt.get('run_id')}, not {run_id}")
+    resumed = _resume(run_dir, run_id, info)
+    if resumed is not None:
+        ckpt = resumed[1]
         model.load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])
         state = TrainState.from_checkpoint(ckpt)
@@ -319,7 +373,8 @@ def _train(spec: RunSpec, run_dir: Path, workdir: Path, cache_root: Path | None,
         schedule=ValSchedule(**dict(spec.val_schedule.items())), with_rpe=with_rpe,
         num_workers=num_workers, log=log, board=_tensorboard(run_dir, main, state.global_step),
         show=progress and main,
-        milestones=milestone_epochs(spec.epochs) if keep_milestones else set())
+        milestones=milestone_epochs(spec.epochs) if keep_milestones else set(),
+        resumed_from=resumed[0] if resumed is not None else None)
     try:
         for epoch in range(state.epoch, spec.epochs):
             summary = _run_epoch(ctx, state, epoch)
@@ -394,8 +449,10 @@ def _run_epoch(ctx: TrainContext, state: TrainState, epoch: int) -> dict[str, An
     summary["best_epoch"] = state.best["epoch"]
     summary["seconds"] = time.perf_counter() - t_epoch
     summary["val_scenarios"] = val.scenarios if (val is not None and info.is_main) else None
+    resumed, ctx.resumed_from = ctx.resumed_from, None
     ctx.log.write({"kind": "epoch", **{k: v for k, v in summary.items()
-                                       if k != "val_scenarios"}})
+                                       if k != "val_scenarios"},
+                   **({"resumed_from": resumed} if resumed else {})})
     state.epoch = epoch + 1
     return summary
 

@@ -13,7 +13,9 @@ Run folder::
     RUN_DIR/log.jsonl       one JSON object a line: {"kind": "step" | "epoch", "epoch", ...}
     RUN_DIR/last.pt         checkpoint after the last completed epoch (resume point)
     RUN_DIR/best.pt         checkpoint of the best epoch (lowest val brier_min_fde_k6)
-    RUN_DIR/epoch_XXX.pt    copies after XXX completed epochs (20/40/60/80 %), optional
+    RUN_DIR/epoch_XXX.pt    copies after XXX completed epochs (20/40/60/80 %), optional; with
+                            best.pt the fallbacks when last.pt does not load
+                            (`find_resume_checkpoint` has the rule)
     RUN_DIR/val_last.json   per-scenario focal metrics of the last validation (and val_best.json)
     RUN_DIR/metrics.json    best epoch, best and final val metrics, per-epoch history
     RUN_DIR/DONE            written last (contains the run id): the run is finished
@@ -28,12 +30,16 @@ Checkpoint format (`CHECKPOINT_FORMAT`; ``torch.save`` of a dict of tensors and 
      "history": [per-epoch summaries], "world_size": int,
      "rng": {"torch": ByteTensor, "numpy": list, "python": list}  (rank 0, informational: every
             epoch reseeds torch / numpy / random from (seed, rank, epoch))}
+
+A checkpoint that cannot be used (unreadable, not a trajbench checkpoint, another run's) raises
+`CheckpointError`, a ValueError whose message names the file.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import re
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -226,17 +232,185 @@ def copy_durable(src: Path, dst: Path) -> None:
     durable_replace(tmp, Path(dst))
 
 
-def load_checkpoint(path: str | Path) -> dict[str, Any]:
-    state = torch.load(Path(path), map_location="cpu", weights_only=True)
-    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path}: not a trajbench training checkpoint ({CHECKPOINT_FORMAT})")
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used: unreadable (empty, truncated, garbage), not a trajbench
+    training checkpoint (a plain state_dict, a pickled module), or another run's. The message
+    names the file: ``PATH: reason``. ``path`` and ``reason`` are kept as attributes."""
+
+    def __init__(self, path: str | Path, reason: str) -> None:
+        super().__init__(f"{path}: {reason}")
+        self.path = Path(path)
+        self.reason = reason
+
+
+#: what every trajbench training checkpoint holds (module docstring)
+CHECKPOINT_KEYS = ("run_id", "epoch", "global_step", "model", "optimizer", "best", "history")
+_ZIP_MAGIC = b"PK\x03\x04"
+
+
+def _unreadable_reason(path: Path, exc: Exception) -> str:
+    """Why ``torch.load(path, weights_only=True)`` failed, in trajbench's words (torch's own
+    message is not repeated: it suggests ``weights_only=False``, which trajbench never uses)."""
+    try:
+        size = path.stat().st_size
+        with open(path, "rb") as f:
+            head = f.read(4)
+    except OSError:
+        size, head = -1, b""
+    if size == 0:
+        return "empty file (0 bytes): not a usable checkpoint"
+    global_name = re.search(r"Unsupported global: GLOBAL ([\w.]+)", str(exc))
+    if global_name:
+        return (f"holds Python objects ({global_name.group(1)}), not only tensors and plain "
+                "types: not a trajbench training checkpoint (trajbench loads checkpoints with "
+                "weights_only=True and never runs code from them)")
+    if head == _ZIP_MAGIC:
+        return f"truncated or damaged checkpoint (an incomplete torch archive of {size} bytes)"
+    return f"not a torch checkpoint file (unrecognised content, {size} byte{'s' * (size != 1)})"
+
+
+def load_checkpoint(path: str | Path, run_id: str | None = None) -> dict[str, Any]:
+    """A trajbench training checkpoint (``torch.load(..., weights_only=True)``, on the CPU).
+
+    Raises `CheckpointError` (a ValueError naming the file) when the file cannot be read, is not
+    a trajbench checkpoint (e.g. a plain state_dict) or, given `run_id`, belongs to another run;
+    FileNotFoundError when it is missing. Other OSErrors (permissions, I/O) pass through.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: checkpoint not found")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except OSError:
+        raise
+    except Exception as exc:  # RuntimeError, UnpicklingError, EOFError, KeyError, ... by content
+        raise CheckpointError(path, _unreadable_reason(path, exc)) from None
+    if not isinstance(state, dict):
+        raise CheckpointError(path, f"holds a {type(state).__name__}, not a trajbench training "
+                                    f"checkpoint ({CHECKPOINT_FORMAT})")
+    if state.get("format") != CHECKPOINT_FORMAT:
+        if "format" in state:
+            what = f"format {state['format']!r}, this trajbench reads {CHECKPOINT_FORMAT}"
+        elif state and all(isinstance(v, torch.Tensor) for v in state.values()):
+            what = f"a plain state_dict, not a trajbench training checkpoint ({CHECKPOINT_FORMAT})"
+        else:
+            what = f"not a trajbench training checkpoint (no format {CHECKPOINT_FORMAT})"
+        raise CheckpointError(path, what)
+    missing = [k for k in CHECKPOINT_KEYS if k not in state]
+    if missing:
+        raise CheckpointError(path, f"damaged trajbench checkpoint: no {', '.join(missing)}")
+    if run_id is not None and state["run_id"] != run_id:
+        raise CheckpointError(path, f"belongs to run {state['run_id']}, not run {run_id} "
+                                    "(another run's checkpoint)")
     return state
 
 
 def checkpoint_path(run_dir: str | Path, checkpoint: str | Path = "best") -> Path:
+    """``RUN_DIR/best.pt`` or ``RUN_DIR/last.pt`` for ``"best"`` / ``"last"``, else the path."""
     if str(checkpoint) in ("best", "last"):
         return Path(run_dir) / f"{checkpoint}.pt"
     return Path(checkpoint)
+
+
+@dataclass(frozen=True)
+class ResumePoint:
+    """Where `find_resume_checkpoint` says a run continues.
+
+    ``path``/``state``: the checkpoint chosen (None: start from epoch 0); ``rejected``: the
+    ``(path, reason)`` of every checkpoint tried that did not load (``best.pt`` included, which
+    is checked on every resume); ``restored_best``: the checkpoint copied over an unreadable
+    ``best.pt`` (same run, same epoch), else None."""
+
+    path: Path | None
+    state: dict[str, Any] | None
+    rejected: list[tuple[Path, str]]
+    restored_best: Path | None = None
+
+    @property
+    def fallback(self) -> bool:
+        """Whether the run resumes from another checkpoint than ``last.pt``."""
+        return self.path is not None and self.path.name != "last.pt"
+
+
+def milestone_checkpoints(run_dir: str | Path) -> list[tuple[int, Path]]:
+    """``(epochs completed, path)`` of the ``epoch_XXX.pt`` copies, newest first."""
+    found = []
+    for path in Path(run_dir).glob("epoch_*.pt"):
+        digits = path.stem.removeprefix("epoch_")
+        if digits.isdigit():
+            found.append((int(digits), path))
+    return sorted(found, reverse=True)
+
+
+def _try_load(path: Path, run_id: str, rejected: list[tuple[Path, str]],
+              epoch: int | None = None) -> dict[str, Any] | None:
+    if not path.is_file():
+        return None
+    try:
+        state = load_checkpoint(path, run_id)
+    except CheckpointError as exc:
+        rejected.append((path, exc.reason))
+        return None
+    if epoch is not None and int(state["epoch"]) != epoch:
+        rejected.append((path, f"holds epoch {state['epoch']}, its name says {epoch}"))
+        return None
+    return state
+
+
+def find_resume_checkpoint(run_dir: str | Path, run_id: str) -> ResumePoint:
+    """The checkpoint an interrupted run `run_id` resumes from (rank 0 decides, see the loop).
+
+    The rule: ``last.pt`` when it loads and belongs to the run. Otherwise the newest checkpoint
+    of the run that loads: the ``epoch_XXX.pt`` copies newest first (the first that loads), and
+    ``best.pt`` only when it is this run's and its epoch is newer than that copy's (``best.pt``
+    is a full training state too, written from the same dict as that epoch's ``last.pt``).
+    Nothing loads, or nothing is there: start from epoch 0. Every epoch reseeds torch, numpy
+    and random from ``(seed, rank, epoch)``, so resuming from any of them is exact. Every file
+    that fails (`CheckpointError`) is listed in ``rejected``; other OSErrors than a missing file
+    stop the run (a set-up problem, not a damaged file).
+
+    When ``best.pt`` does not load but a loadable checkpoint holds the best epoch, that one is
+    copied over ``best.pt`` (``restored_best``), so that the finished run has its best weights.
+    """
+    run_dir = Path(run_dir)
+    rejected: list[tuple[Path, str]] = []
+    last, best_path = run_dir / "last.pt", run_dir / "best.pt"
+    chosen: Path | None = None
+    best_loads: bool | None = None  # None: not tried
+    state = _try_load(last, run_id, rejected)
+    if state is not None:
+        chosen = last
+    else:
+        for epoch, path in milestone_checkpoints(run_dir):
+            state = _try_load(path, run_id, rejected, epoch)
+            if state is not None:
+                chosen = path
+                break
+        best = _try_load(best_path, run_id, rejected)
+        best_loads = best is not None or not best_path.is_file()
+        if best is not None and (state is None or int(best["epoch"]) > int(state["epoch"])):
+            state, chosen = best, best_path
+    restored = None
+    if state is not None and int(state["best"]["epoch"]) >= 0 and best_path.is_file():
+        if best_loads is None:
+            best_loads = _try_load(best_path, run_id, rejected) is not None
+        if not best_loads:
+            restored = _restore_best(run_dir, run_id, int(state["best"]["epoch"]) + 1)
+    return ResumePoint(chosen, state, rejected, restored)
+
+
+def _restore_best(run_dir: Path, run_id: str, epochs_done: int) -> Path | None:
+    """Copy a loadable checkpoint of the run after `epochs_done` epochs over ``best.pt``."""
+    for path in [run_dir / "last.pt", *(p for e, p in milestone_checkpoints(run_dir)
+                                        if e == epochs_done)]:
+        try:
+            if int(load_checkpoint(path, run_id)["epoch"]) != epochs_done:
+                continue
+        except (CheckpointError, FileNotFoundError):
+            continue
+        copy_durable(path, run_dir / "best.pt")
+        return path
+    return None
 
 
 @dataclass(frozen=True)
@@ -262,7 +436,8 @@ def load_model(run_dir: str | Path, checkpoint: str | Path = "best",
 
     `checkpoint`: ``"best"``, ``"last"`` or a checkpoint path. A folder written by an older
     trajbench loads when its spec has the fields of this version's `RunSpec`; otherwise it is
-    refused with a message naming the folder.
+    refused with a message naming the folder. A checkpoint that is unreadable, not a trajbench
+    checkpoint or another run's raises `CheckpointError` naming the file.
     """
     run_dir = Path(run_dir)
     config = read_config(run_dir)
@@ -275,11 +450,14 @@ def load_model(run_dir: str | Path, checkpoint: str | Path = "best",
         raise ValueError(f"{run_dir}/config.json: not a run spec this trajbench can read "
                          f"({exc}); re-train the run") from None
     path = checkpoint_path(run_dir, checkpoint)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: checkpoint not found")
-    state = load_checkpoint(path)
+    state = load_checkpoint(path, run_id)  # another run's checkpoint is refused
     model = build_predictor(spec.predictor, spec.predictor_config)
-    model.load_state_dict(state["model"])
+    try:
+        model.load_state_dict(state["model"])
+    except (RuntimeError, TypeError, AttributeError) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise CheckpointError(path, f"its weights do not fit predictor {spec.predictor!r} of "
+                                    f"the run ({first})") from None
     model.to(device).eval()
     metrics_path = run_dir / "metrics.json"
     metrics = json.loads(metrics_path.read_text()) if metrics_path.is_file() else None
@@ -316,7 +494,7 @@ def make_spec(predictor: str, dataset: str, root: str | Path, *, seed: int,
     config = None
     if entry.config is not None:
         try:
-            config = entry.config(**(overrides or {}))
+            config = entry.config(**entry.check(dict(overrides or {})))
         except TypeError as exc:
             known = ", ".join(f.name for f in dataclasses.fields(entry.config))
             raise ValueError(f"predictor {predictor!r}: bad --set ({exc}); "

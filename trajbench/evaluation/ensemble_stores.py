@@ -3,6 +3,14 @@
 `ensemble_stores` aligns M stores row by row (refusing different datasets, splits, scenarios or
 tracks) and clusters their pooled modes with `trajbench.ensemble`: per track, or whole worlds per
 scenario for AV2 multi-world. Trajectories stay in the **city frame**.
+
+**Non-finite predictions.** A member row with a NaN / inf coordinate (or a broken row of
+``PredictionStore.read(..., non_finite_probs="broken")``) would carry its NaN into the merged
+modes, so such stores are refused (one line naming the store, scenario and track). With
+``drop_non_finite`` that member's candidates for the track (its worlds of the whole scenario
+with ``multi_world``) are left out and the track is clustered from the other members' modes;
+the provenance records how many (``extra["dropped_non_finite"]``). A track with no finite
+member is an error either way.
 """
 
 from __future__ import annotations
@@ -51,6 +59,23 @@ def _check_compatible(stores: Sequence[PredictionStore]) -> None:
                              f"({len(st)} vs {len(ref)} rows)")
 
 
+def _finite_rows(store: PredictionStore) -> np.ndarray:
+    """``[R]`` bool: rows whose trajectories and probabilities are all finite (chunked)."""
+    out = np.ones(len(store), dtype=bool)
+    for r0 in range(0, len(store), ENSEMBLE_CHUNK_ROWS):
+        r1 = min(len(store), r0 + ENSEMBLE_CHUNK_ROWS)
+        out[r0:r1] = (np.isfinite(store.trajs[r0:r1]).reshape(r1 - r0, -1).all(1)
+                      & np.isfinite(store.probs[r0:r1]).all(1))
+    return out
+
+
+def _what_is_broken(store: PredictionStore, row: int) -> str:
+    bad = np.argwhere(~np.isfinite(store.trajs[row]))
+    if len(bad):
+        return f"non-finite trajectory (mode {bad[0][0]}, step {bad[0][1]})"
+    return "non-finite probabilities"
+
+
 def ensemble_stores(
     stores: Sequence[PredictionStore],
     k: int = 6,
@@ -59,6 +84,9 @@ def ensemble_stores(
     seed: int = 0,
     multi_world: bool = False,
     reference_model: int = 0,
+    *,
+    drop_non_finite: bool = False,
+    names: Sequence[str] | None = None,
 ) -> PredictionStore:
     """Probability-weighted K-means ensemble of M stores of one split (reference section 8).
 
@@ -67,35 +95,84 @@ def ensemble_stores(
     whole worlds of each scenario (world probabilities = each store's focal row, features over
     its FOCAL and SCORED tracks); every row of a scenario then gets the world probabilities.
     `features`: ``"endpoint"`` (alias ``"endpoints"``), ``"trajectory"`` or step indices.
-    Raises ``ValueError`` for stores of different datasets, splits, scenarios or tracks.
-    The result's provenance: predictor ``"ensemble"``, ``extra["members"]`` = the members'.
+    Raises ``ValueError`` for stores of different datasets, splits, scenarios or tracks, and for
+    non-finite members unless `drop_non_finite` (module docstring). `names` (one per store,
+    e.g. the paths) are used in the messages. The result's provenance: predictor
+    ``"ensemble"``, ``extra["members"]`` = the members', ``extra["dropped_non_finite"]`` with
+    `drop_non_finite`: ``{"candidates": (member, track) pairs left out, "modes": their modes,
+    "tracks" / "scenarios": those affected, "by_member": candidates per member}``.
     """
     _check_compatible(stores)
     feats = "endpoint" if features == "endpoints" else features
+    labels = list(names) if names is not None else [f"store {i}" for i in range(len(stores))]
     ref = stores[0]
     aligned = [ref] + [st.take(match_pairs(st.pairs(), ref.pairs())) for st in stores[1:]]
+    keep = np.stack([_finite_rows(st) for st in aligned], axis=1)  # [R, M]
+    if multi_world:  # a world is joint: one broken track drops the member's whole scenario
+        uniq, scen, _ = scenario_slots(ref.scenario_ids)
+        per_scen = np.ones((len(uniq), len(stores)), dtype=bool)
+        np.logical_and.at(per_scen, scen, keep)
+        keep_rows = per_scen[scen]
+    else:
+        keep_rows = keep
+    if not keep.all() and not drop_non_finite:
+        r, i = map(int, np.argwhere(~keep)[0])
+        raise ValueError(f"{labels[i]}: scenario {ref.scenario_ids[r]}, track "
+                         f"{ref.track_ids[r]}: {_what_is_broken(aligned[i], r)} "
+                         f"({int((~keep[:, i]).sum())} track(s) of this store); refusing to "
+                         f"ensemble it (--drop-non-finite / drop_non_finite=True leaves such "
+                         f"candidates out)")
     opts: dict[str, Any] = dict(k=k, num_models=len(stores), features=feats, init=init,
                                 seed=seed, reference_model=reference_model)
     trajs = np.zeros((len(ref), k, ref.num_steps, 2))
     probs = np.zeros((len(ref), k))
-    if multi_world:
-        _ensemble_worlds(aligned, opts, trajs, probs)
+    run = _ensemble_worlds if multi_world else _ensemble_tracks
+    if keep_rows.all():
+        run(aligned, opts, trajs, probs)
     else:
-        for r0 in range(0, len(ref), ENSEMBLE_CHUNK_ROWS):  # bounds the pooled copy
-            r1 = min(len(ref), r0 + ENSEMBLE_CHUNK_ROWS)
-            trajs[r0:r1], probs[r0:r1] = kmeans_ensemble(
-                np.concatenate([s.trajs[r0:r1] for s in aligned], axis=1),
-                np.concatenate([s.probs[r0:r1] for s in aligned], axis=1), **opts)
+        patterns, inverse = np.unique(keep_rows, axis=0, return_inverse=True)
+        for j, pattern in enumerate(patterns):
+            rows = np.flatnonzero(inverse.reshape(-1) == j)
+            members = np.flatnonzero(pattern)
+            if not len(members):
+                r = int(rows[0])
+                raise ValueError(f"scenario {ref.scenario_ids[r]}, track {ref.track_ids[r]}: "
+                                 f"every store's prediction is non-finite; nothing to ensemble "
+                                 f"({len(rows)} such track(s))")
+            ref_pos = np.flatnonzero(members == reference_model)
+            sub_opts = {**opts, "num_models": len(members),
+                        "reference_model": int(ref_pos[0]) if len(ref_pos) else 0}
+            sub_t, sub_p = np.zeros((len(rows), k, ref.num_steps, 2)), np.zeros((len(rows), k))
+            run([aligned[m].take(rows) for m in members.tolist()], sub_opts, sub_t, sub_p)
+            trajs[rows], probs[rows] = sub_t, sub_p
     params = {"k": k, "features": feats if isinstance(feats, str) else list(feats),
               "init": init, "seed": seed, "multi_world": multi_world,
               "reference_model": reference_model}
-    members = [s.provenance.to_dict() for s in stores]
-    digest = stable_digest([params, [m["config_hash"] for m in members],
-                            [m["run_id"] for m in members]])
+    members_prov = [s.provenance.to_dict() for s in stores]
+    digest = stable_digest([params, [m["config_hash"] for m in members_prov],
+                            [m["run_id"] for m in members_prov]])
+    extra: dict[str, Any] = {"members": members_prov, "ensemble": params}
+    if drop_non_finite:
+        dropped = ~keep_rows
+        hit = dropped.any(1)
+        extra["dropped_non_finite"] = {
+            "candidates": int(dropped.sum()), "modes": int(dropped.sum()) * ref.num_modes,
+            "tracks": int(hit.sum()), "scenarios": len(np.unique(ref.scenario_ids[hit])),
+            "by_member": dropped.sum(0).tolist()}
     prov = Provenance(dataset=ref.provenance.dataset, split=ref.provenance.split,
-                      predictor="ensemble", config_hash=digest,
-                      extra={"members": members, "ensemble": params})
+                      predictor="ensemble", config_hash=digest, extra=extra)
     return PredictionStore(ref.scenario_ids, ref.track_ids, ref.categories, trajs, probs, prov)
+
+
+def _ensemble_tracks(aligned: Sequence[PredictionStore], opts: Mapping[str, Any],
+                     trajs: np.ndarray, probs: np.ndarray) -> None:
+    """Per-track ensemble of row-aligned stores into ``trajs [R, k, T, 2]``, ``probs [R, k]``."""
+    n = len(aligned[0])
+    for r0 in range(0, n, ENSEMBLE_CHUNK_ROWS):  # bounds the pooled copy
+        r1 = min(n, r0 + ENSEMBLE_CHUNK_ROWS)
+        trajs[r0:r1], probs[r0:r1] = kmeans_ensemble(
+            np.concatenate([s.trajs[r0:r1] for s in aligned], axis=1),
+            np.concatenate([s.probs[r0:r1] for s in aligned], axis=1), **opts)
 
 
 def _ensemble_worlds(aligned: Sequence[PredictionStore], opts: Mapping[str, Any],

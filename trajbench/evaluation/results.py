@@ -15,11 +15,21 @@ File layout (``format`` ``trajbench-metrics/1``)::
 
 Files written before ``format`` existed have the same keys without ``format`` and
 ``skipped_scenarios``; they load with an empty skipped list.
+
+**Strict JSON.** Everything written here (and by ``trajbench score``) goes through
+`dumps_strict`: no ``NaN`` / ``Infinity`` tokens. A non-finite float (e.g. the +inf minFDE of a
+broken prediction, the NaN mean of an empty cell) is written as ``null``, and the top-level key
+``non_finite_values`` (`NON_FINITE_KEY`) says which were which: ``{"inf" | "-inf" | "nan":
+{JSON pointer of the container: [keys / list indices]}}``. `restore_non_finite` (used by
+`EvalMetrics.read`) puts the floats back, so a file reads back to the values that were scored.
+Older files with ``NaN`` / ``Infinity`` tokens still read.
 """
 
 from __future__ import annotations
 
 import json
+import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -31,6 +41,76 @@ from trajbench.io import atomic_write_text
 METRICS_FORMAT = "trajbench-metrics/1"
 #: the protocols an evaluation may hold, in file order
 PROTOCOL_KEYS = ("av1", "av2", "av2_multi")
+#: top-level key listing the non-finite floats that a strict file writes as null
+NON_FINITE_KEY = "non_finite_values"
+
+
+def _kind(value: float) -> str:
+    return "nan" if math.isnan(value) else ("inf" if value > 0 else "-inf")
+
+
+def _pointer(path: tuple[str | int, ...]) -> str:
+    """The JSON pointer (RFC 6901) of a path of dict keys / list indices."""
+    return "".join("/" + str(p).replace("~", "~0").replace("/", "~1") for p in path)
+
+
+def json_safe(obj: Any, found: dict[str, dict[str, list]] | None = None,
+              path: tuple[str | int, ...] = ()) -> Any:
+    """A copy of `obj` that ``json.dumps(..., allow_nan=False)`` accepts.
+
+    Numpy scalars and arrays become Python numbers and lists, tuples become lists, and every
+    non-finite float becomes None; with `found`, each one is recorded as
+    ``found[kind][pointer of its container]`` += [its key or list index] (kind: "inf", "-inf"
+    or "nan").
+    """
+    if isinstance(obj, np.ndarray):
+        obj = obj.tolist()
+    elif isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float):
+        if math.isfinite(obj):
+            return obj
+        if found is not None and path:
+            found.setdefault(_kind(obj), {}).setdefault(_pointer(path[:-1]), []).append(path[-1])
+        return None
+    if isinstance(obj, Mapping):
+        return {k: json_safe(v, found, (*path, str(k))) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        if all(type(v) is float and math.isfinite(v) for v in obj):  # fast path: plain numbers
+            return list(obj)
+        return [json_safe(v, found, (*path, i)) for i, v in enumerate(obj)]
+    return obj
+
+
+def strict_json(obj: Mapping[str, Any]) -> dict[str, Any]:
+    """`json_safe` of a document, plus `NON_FINITE_KEY` when some value was not finite."""
+    found: dict[str, dict[str, list]] = {}
+    out = json_safe({k: v for k, v in obj.items() if k != NON_FINITE_KEY}, found)
+    if found:
+        out[NON_FINITE_KEY] = found
+    return out
+
+
+def dumps_strict(obj: Mapping[str, Any], **kwargs: Any) -> str:
+    """``json.dumps`` of `strict_json` (``allow_nan=False``: it cannot emit NaN / Infinity)."""
+    return json.dumps(strict_json(obj), allow_nan=False, **kwargs)
+
+
+def restore_non_finite(doc: dict[str, Any]) -> dict[str, Any]:
+    """Inverse of `strict_json`: puts the recorded non-finite floats back (in place)."""
+    found = doc.pop(NON_FINITE_KEY, None)
+    if not isinstance(found, dict):
+        return doc
+    values = {"nan": math.nan, "inf": math.inf, "-inf": -math.inf}
+    for kind, containers in found.items():
+        for pointer, keys in dict(containers).items():
+            node: Any = doc
+            for token in pointer.split("/")[1:]:
+                token = token.replace("~1", "/").replace("~0", "~")
+                node = node[int(token)] if isinstance(node, list) else node[token]
+            for key in keys:
+                node[key] = values[kind]
+    return doc
 
 
 class MetricsFileError(ValueError):
@@ -126,7 +206,7 @@ class EvalMetrics:
 
     def write(self, path: str | Path) -> Path:
         path = Path(path)
-        atomic_write_text(path, json.dumps(self.to_dict(), indent=1, default=float))
+        atomic_write_text(path, dumps_strict(self.to_dict(), indent=1))
         return path
 
     @classmethod
@@ -138,4 +218,8 @@ class EvalMetrics:
             raise MetricsFileError(f"{path}: cannot read evaluation metrics: {exc}") from None
         if not isinstance(data, dict):
             raise MetricsFileError(f"{path}: not an evaluation's metrics file")
+        try:
+            restore_non_finite(data)
+        except (KeyError, IndexError, TypeError, ValueError) as exc:
+            raise MetricsFileError(f"{path}: bad {NON_FINITE_KEY!r} ({exc!r})") from None
         return cls.from_dict(data, str(path))

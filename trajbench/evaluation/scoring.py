@@ -19,17 +19,32 @@ frame); ensembles of stores from `trajbench.evaluation.ensemble_stores`.
   Means are exact (`MetricAccumulator`); every metric name carries the budget suffix
   (``min_fde_k6``). The single-agent protocols score the focal track by default
   (``agents="scored"`` / ``"all"`` score more tracks, with a per-category breakdown).
+  **Non-finite predictions** keep the official convention (a NaN / inf mode never wins; a track
+  without a finite kept mode gets +inf errors and a miss, so the means it enters are +inf) and
+  are counted: ``non_finite_tracks`` (per metric) and ``non_finite_predictions``.
+
+* `score_split` scores a store against the ground truth of a whole split and is exact about
+  what it scored (`Coverage`): a store of another split, a split scenario without predictions,
+  a store scenario that is not in the split or a scored track without a prediction raise a
+  one-line `CoverageError` naming the first ids and the counts, unless ``allow_partial``, which
+  scores the scenarios both hold and lists the rest under ``coverage``. ``trajbench score``
+  (stores and submission files alike) goes through it; `score_summary` is its printed summary.
 """
 
 from __future__ import annotations
 
+import json
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from trajbench.evaluation.ground_truth import GroundTruth, category_mask
+from trajbench.adapter import DatasetAdapter
+from trajbench.evaluation.ground_truth import GroundTruth, category_mask, load_ground_truth
+from trajbench.evaluation.results import json_safe
 from trajbench.evaluation.store import (
     PredictionStore,
     match_pairs,
@@ -56,6 +71,10 @@ WORLD_KEYS = ("avg_min_ade", "avg_min_fde", "actor_mr", "avg_brier_min_fde",
               "actor_collision_rate")
 #: scenarios per chunk of multi-world scoring (bounds the padded [S, A, K, T, 2] copy)
 WORLD_CHUNK = 1024
+#: ids named in a coverage error or note (the rest are counted)
+SHOWN_IDS = 3
+#: rows per chunk of the non-finite check (bounds the [rows, K, T, 2] copy)
+FINITE_CHUNK_ROWS = 1 << 14
 
 
 def _budgets(k: int | Sequence[int]) -> list[int]:
@@ -119,6 +138,29 @@ def _floats(values: torch.Tensor | np.ndarray) -> list[float]:
     return [float(v) for v in np.asarray(arr, dtype=np.float64).reshape(-1)]
 
 
+def _broken(store: PredictionStore, idx: np.ndarray) -> np.ndarray:
+    """``[len(idx)]`` bool: store rows `idx` with a non-finite coordinate in some mode."""
+    out = np.zeros(len(idx), dtype=bool)
+    for r0 in range(0, len(idx), FINITE_CHUNK_ROWS):
+        rows = idx[r0:r0 + FINITE_CHUNK_ROWS]
+        out[r0:r0 + len(rows)] = ~np.isfinite(store.trajs[rows]).reshape(len(rows), -1).all(1)
+    return out
+
+
+def _non_finite(store: PredictionStore, idx: np.ndarray,
+                metrics: Mapping[str, torch.Tensor]) -> dict[str, Any]:
+    """``non_finite_tracks`` (+inf values per metric) and ``non_finite_predictions`` (the
+    scored store rows `idx` with a non-finite coordinate: count and first few ids)."""
+    bad = idx[_broken(store, idx)]
+    return {
+        "non_finite_tracks": {name: int(torch.isposinf(v).sum()) for name, v in metrics.items()},
+        "non_finite_predictions": {
+            "tracks": len(bad),
+            "first": [[str(store.scenario_ids[r]), str(store.track_ids[r])]
+                      for r in bad[:SHOWN_IDS].tolist()]},
+    }
+
+
 def score_store(
     store: PredictionStore,
     gt: GroundTruth,
@@ -146,10 +188,17 @@ def score_store(
     Returns:
         ``{"protocol", "num_scenarios", "num_tracks", "k", "conventions", "metrics" (overall
         means, with ``n``), "breakdowns" ({group: {label: means}}), "omitted" (NaN counts),
-        "missing" ({"scenarios", "tracks", "scenarios_dropped", "not_in_ground_truth"}),
-        "per_scenario" ({"scenario_ids": [...], metric: [...]} of the focal track, or of the
-        worlds for av2_multi, plus ``cv_fde``), "provenance", "accumulator" (state_dict)}``.
-        Float values may be NaN / inf (Python's json writes and reads them).
+        "non_finite_tracks" ({metric: number of scored rows, tracks or av2_multi scenarios,
+        whose value is +inf because of non-finite predictions}), "non_finite_predictions"
+        ({"tracks": scored tracks with a non-finite coordinate in some mode, "first": [[scenario,
+        track], ...]}), "missing" ({"scenarios", "tracks", "scenarios_dropped",
+        "not_in_ground_truth"}), "per_scenario" ({"scenario_ids": [...], metric: [...]} of the
+        focal track, or of the worlds for av2_multi, plus ``cv_fde``), "provenance",
+        "accumulator" (state_dict)}``. Float values may be NaN / inf in memory; write them with
+        `trajbench.evaluation.results.dumps_strict` (null, and where, in the file).
+        A store scenario that `gt` lacks is listed (``not_in_ground_truth``), not an error: this
+        is what ``evaluate_model`` relies on (ground truth that failed to load); `score_split`
+        is the strict, split-level entry point.
     """
     if protocol not in PROTOCOLS:
         raise ValueError(f"protocol must be one of {PROTOCOLS}, got {protocol!r}")
@@ -191,12 +240,16 @@ def _score_single(store, gt, protocol, ks, groups, agents, allow_missing, miss_t
     per_scenario["cv_fde"] = _floats(cv[focal])
     missing = _missing_report(store, gt, all_rows, all_idx, dropped)
     conventions = {"tracks": agents, "renormalize": protocol == "av1",
-                   "miss_threshold": miss_threshold, "best_mode": "min FDE among the top-k"}
+                   "miss_threshold": miss_threshold, "best_mode": "min FDE among the top-k",
+                   "non_finite": "a non-finite ADE / FDE of a mode counts as +inf: it never "
+                                 "wins, and a track without a finite kept mode has +inf errors "
+                                 "(and a miss)"}
     return _result(protocol, ks, acc, len(np.unique(gt.scenario_ids[rows])), len(rows),
-                   conventions, missing, per_scenario)
+                   conventions, missing, per_scenario, _non_finite(store, idx, metrics))
 
 
 def _result(protocol, ks, acc, num_scenarios, num_tracks, conventions, missing, per_scenario,
+            non_finite: Mapping[str, Any],
             extra_metrics: Mapping[str, float] | None = None) -> dict[str, Any]:
     computed = acc.compute()
     overall = dict(computed["overall"])
@@ -210,6 +263,7 @@ def _result(protocol, ks, acc, num_scenarios, num_tracks, conventions, missing, 
         "metrics": overall,
         "breakdowns": computed["by"],
         "omitted": acc.omitted()["overall"],
+        **non_finite,
         "missing": missing,
         "per_scenario": per_scenario,
         "accumulator": acc.state_dict(),
@@ -294,9 +348,183 @@ def _score_worlds(store, gt, ks, groups, allow_missing, miss_threshold, edges) -
     conventions = {"tracks": "scored", "world_probabilities": "focal row",
                    "renormalize": False, "miss_threshold": miss_threshold,
                    "best_world": "min mean FDE, used for every metric",
-                   "actor_mr": "mean over scenarios; actor_mr_pooled_k*: pooled over actors"}
+                   "actor_mr": "mean over scenarios; actor_mr_pooled_k*: pooled over actors",
+                   "non_finite": "a world with a non-finite scored track counts as +inf: it "
+                                 "never wins, and a scenario without a finite kept world has "
+                                 "+inf errors"}
     return _result("av2_multi", ks, acc, s, len(rows), conventions, missing, per_scenario,
-                   pooled)
+                   _non_finite(store, idx, metrics), pooled)
 
 
-__all__ = ["DIFFICULTY_EDGES", "GROUPS", "PROTOCOLS", "score_store"]
+# --- split-level scoring -----------------------------------------------------------------------
+
+
+class CoverageError(ValueError):
+    """A store that does not match the split it is scored against (one line: ids and counts)."""
+
+
+def _ids(values: Sequence[str]) -> str:
+    """The first `SHOWN_IDS` of `values`, comma-separated (``...`` when there are more)."""
+    head = ", ".join(str(v) for v in values[:SHOWN_IDS])
+    return head + (", ..." if len(values) > SHOWN_IDS else "")
+
+
+@dataclass(frozen=True)
+class Coverage:
+    """What a store covers of a split: scenario ids (sorted) and the tracks a protocol scores.
+
+    ``tracks``: the tracks the protocol scores (``"focal"``, or ``"scored"`` = FOCAL and SCORED
+    for av2_multi); ``missing_tracks``: those of the scenarios both hold that have no prediction
+    (``[scenario, track]``); ``no_ground_truth``: scenarios both hold whose ground truth failed
+    to load (listed in ``ground_truth_failures``; not scored, not an error).
+    """
+
+    split: str
+    store_split: str
+    split_scenarios: int
+    store_scenarios: int
+    tracks: str
+    missing_scenarios: list[str]
+    extra_scenarios: list[str]
+    missing_tracks: list[list[str]]
+    no_ground_truth: list[str]
+
+    @property
+    def complete(self) -> bool:
+        """Same split, same scenarios, every scored track predicted."""
+        return (self.split == self.store_split and not self.missing_scenarios
+                and not self.extra_scenarios and not self.missing_tracks)
+
+    def problems(self) -> list[str]:
+        """One phrase per way the store and the split differ (empty when `complete`)."""
+        out = []
+        if self.store_split != self.split:
+            out.append(f"its provenance split is {self.store_split!r}, not {self.split!r}")
+        if self.missing_scenarios:
+            out.append(f"{len(self.missing_scenarios)} of the split's {self.split_scenarios} "
+                       f"scenario(s) have no prediction ({_ids(self.missing_scenarios)})")
+        if self.extra_scenarios:
+            out.append(f"{len(self.extra_scenarios)} of its {self.store_scenarios} scenario(s) "
+                       f"are not in the split ({_ids(self.extra_scenarios)})")
+        if self.missing_tracks:
+            shown = [f"scenario {s} track {t}" for s, t in self.missing_tracks]
+            out.append(f"{len(self.missing_tracks)} {self.tracks} track(s) have no prediction "
+                       f"({_ids(shown)})")
+        return out
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"complete": self.complete, "split": self.split, "store_split": self.store_split,
+                "split_scenarios": self.split_scenarios, "store_scenarios": self.store_scenarios,
+                "tracks": self.tracks, "missing_scenarios": self.missing_scenarios,
+                "extra_scenarios": self.extra_scenarios, "missing_tracks": self.missing_tracks,
+                "no_ground_truth": self.no_ground_truth}
+
+
+def split_scenarios(adapter: DatasetAdapter, root: str | Path, split: str) -> np.ndarray:
+    """Sorted unique scenario ids of `split` under `root` (``adapter.scenario_id`` of each file)."""
+    files = adapter.scenario_files(Path(root), split)
+    return np.unique(np.array([adapter.scenario_id(Path(f), split) for f in files], dtype=str))
+
+
+def default_protocol(adapter: DatasetAdapter, root: str | Path, split: str) -> str:
+    """``av1`` for AV1-format data, else ``av2`` (single-agent)."""
+    return "av1" if adapter.data_format(Path(root), split) == "av1" else "av2"
+
+
+def score_split(
+    store: PredictionStore,
+    adapter: DatasetAdapter,
+    root: str | Path,
+    split: str | None = None,
+    protocol: str | None = None,
+    *,
+    allow_partial: bool = False,
+    source: str = "the store",
+    progress: bool = True,
+    **options: Any,
+) -> dict[str, Any]:
+    """`score_store` of `store` against the ground truth of `split` (default: the store's).
+
+    Raises `CoverageError` (one line: the first ids and the counts) when the store's provenance
+    split is not `split`, when a scenario of the split has no prediction, a store scenario is
+    not in the split, or a track the protocol scores (focal; FOCAL and SCORED for av2_multi)
+    has no prediction; with ``allow_partial`` it scores the scenarios both hold instead and
+    records the differences under ``coverage`` (`Coverage.to_dict`). No overlap at all is always
+    an error. `protocol` defaults to `default_protocol`; `options` go to `score_store`.
+    The result also holds ``ground_truth_failures`` (scenarios whose ground truth failed).
+    """
+    store_split = store.provenance.split
+    split = split or store_split
+    if split != store_split and not allow_partial:
+        raise CoverageError(f"{source} holds predictions for split {store_split!r} (its "
+                            f"provenance), not {split!r}: score it with --split {store_split}, "
+                            f"or --allow-partial to score the scenarios both hold")
+    ids = split_scenarios(adapter, root, split)
+    have = store.scenarios()
+    both = np.intersect1d(have, ids)
+    if not len(both):
+        raise CoverageError(f"none of the {len(have)} scenario(s) of {source} "
+                            f"({_ids(have.tolist())}) is a scenario of {Path(root) / split} "
+                            f"({len(ids)} scenario(s)): wrong --split or --root?")
+    protocol = protocol or default_protocol(adapter, root, split)
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"protocol must be one of {PROTOCOLS}, got {protocol!r}")
+    truth, failures = load_ground_truth(adapter, Path(root), split, scenario_ids=both.tolist(),
+                                        progress=progress)
+    tracks = "scored" if protocol == "av2_multi" else "focal"
+    rows = np.flatnonzero(category_mask(truth.categories, tracks))
+    lost = rows[match_pairs(store.pairs(), (truth.scenario_ids[rows], truth.track_ids[rows])) < 0]
+    coverage = Coverage(
+        split=split, store_split=store_split, split_scenarios=len(ids),
+        store_scenarios=len(have), tracks=tracks,
+        missing_scenarios=np.setdiff1d(ids, have).tolist(),
+        extra_scenarios=np.setdiff1d(have, ids).tolist(),
+        missing_tracks=[[str(truth.scenario_ids[r]), str(truth.track_ids[r])]
+                        for r in lost.tolist()],
+        no_ground_truth=np.setdiff1d(both, truth.scenarios()).tolist())
+    if not coverage.complete and not allow_partial:
+        raise CoverageError(f"{source} does not cover {Path(root) / split}: "
+                            + "; ".join(coverage.problems())
+                            + " (--allow-partial scores the scenarios both hold and lists the "
+                              "rest)")
+    # the whole store: score_store reads only the rows it matches (and lists the others)
+    result = score_store(store, truth, protocol=protocol, allow_missing=allow_partial, **options)
+    result["coverage"] = coverage.to_dict()
+    result["ground_truth_failures"] = failures
+    return result
+
+
+def score_summary(result: Mapping[str, Any]) -> str:
+    """What ``trajbench score`` prints: the protocol and overall metrics as strict JSON (null for
+    a non-finite mean), then one ``note:`` line per thing that qualifies the numbers."""
+    head = {"protocol": result["protocol"], **result["metrics"]}
+    lines = [json.dumps(json_safe(head), indent=1, allow_nan=False)]
+    cov = result.get("coverage")
+    if cov and not cov["complete"]:
+        lines.append(f"note: partial score (--allow-partial): {result['num_scenarios']} "
+                     f"scenario(s) scored; " + "; ".join(Coverage(**{
+                         k: v for k, v in cov.items() if k != "complete"}).problems())
+                     + " (all ids under 'coverage' in --json)")
+    if cov and cov["no_ground_truth"]:
+        lines.append(f"note: {len(cov['no_ground_truth'])} scenario(s) have no readable ground "
+                     f"truth and are not scored ({_ids(cov['no_ground_truth'])}; see "
+                     f"'ground_truth_failures')")
+    broken = result.get("non_finite_predictions", {})
+    if broken.get("tracks"):
+        hit = {k: v for k, v in result["non_finite_tracks"].items() if v}
+        shown = [f"scenario {s} track {t}" for s, t in broken["first"]]
+        if hit:
+            effect = ("infinite per metric (non_finite_tracks): "
+                      + ", ".join(f"{k} {v}" for k, v in hit.items())
+                      + "; those means are infinite, null in the JSON")
+        else:
+            effect = "no metric is infinite (a finite mode won every time)"
+        lines.append(f"note: {broken['tracks']} scored track(s) have non-finite predictions "
+                     f"({_ids(shown)}{', ...' if broken['tracks'] > len(shown) else ''}); by "
+                     f"the official convention a non-finite mode never wins and a track without "
+                     f"a finite kept mode gets infinite errors (and a miss); {effect}")
+    return "\n".join(lines)
+
+
+__all__ = ["DIFFICULTY_EDGES", "GROUPS", "PROTOCOLS", "Coverage", "CoverageError",
+           "default_protocol", "score_split", "score_store", "score_summary", "split_scenarios"]

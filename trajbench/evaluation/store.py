@@ -24,7 +24,11 @@ are read-only views (copy before writing into them). Writes are atomic: a tempor
 same folder, fsync, rename.
 
 Non-finite trajectories are allowed (a broken predictor's output must be scoreable: the metric
-core counts such modes as infinitely bad); non-finite or negative probabilities are not.
+core counts such modes as infinitely bad); non-finite or negative probabilities are not (the
+error names the first such row). ``read(path, non_finite_probs="broken")`` reads a file whose
+rows have non-finite probabilities as *broken rows* (NaN trajectories, zero probabilities,
+counted in ``provenance.extra["non_finite_probs_rows"]``), which an ensemble with
+``drop_non_finite`` then leaves out.
 """
 
 from __future__ import annotations
@@ -230,8 +234,12 @@ class PredictionStore(TrackRows):
         if r and (self.categories.min() < TrackCategory.FRAGMENT
                   or self.categories.max() > TrackCategory.FOCAL):
             raise ValueError("categories must be TrackCategory values 0..3")
-        if not np.all(np.isfinite(self.probs)) or np.any(self.probs < 0):
-            raise ValueError("probs must be finite and >= 0")
+        bad = ~(np.isfinite(self.probs) & (self.probs >= 0)).all(1) if r else np.zeros(0, bool)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise ValueError(f"probs must be finite and >= 0: {int(bad.sum())} row(s) are not, "
+                             f"e.g. scenario {self.scenario_ids[i]}, track {self.track_ids[i]}: "
+                             f"{np.round(self.probs[i], 6).tolist()}")
         (codes,) = pair_codes((self.scenario_ids, self.track_ids))
         uniq, first, counts = np.unique(codes, return_index=True, return_counts=True)
         if len(uniq) != r:
@@ -418,8 +426,17 @@ class PredictionStore(TrackRows):
         return path
 
     @classmethod
-    def read(cls, path: str | Path) -> PredictionStore:
-        """Read a store written by `write`; `StoreError` (naming `path`) for anything else."""
+    def read(cls, path: str | Path, non_finite_probs: str = "raise") -> PredictionStore:
+        """Read a store written by `write`; `StoreError` (naming `path`) for anything else.
+
+        `non_finite_probs`: ``"raise"`` (a row with non-finite probabilities is an error naming
+        its scenario and track) or ``"broken"`` (such rows are read as broken rows: NaN
+        trajectories, zero probabilities; their number is ``provenance.extra
+        ["non_finite_probs_rows"]``).
+        """
+        if non_finite_probs not in ("raise", "broken"):
+            raise ValueError(f"non_finite_probs must be 'raise' or 'broken', got "
+                             f"{non_finite_probs!r}")
         path = Path(path)
         try:
             table = pq.read_table(path)
@@ -442,23 +459,31 @@ class PredictionStore(TrackRows):
             raise StoreError(f"{path}: prediction-store format version {meta.get('version')!r}; "
                              f"this trajbench reads version {VERSION}")
         try:
-            return cls._from_table(table, meta)
+            return cls._from_table(table, meta, non_finite_probs == "broken")
         except (KeyError, ValueError, TypeError, pa.ArrowException) as exc:
             raise StoreError(f"{path}: corrupt prediction store ({exc})") from exc
 
     @classmethod
-    def _from_table(cls, table: pa.Table, meta: Mapping[str, Any]) -> PredictionStore:
+    def _from_table(cls, table: pa.Table, meta: Mapping[str, Any],
+                    broken_probs: bool = False) -> PredictionStore:
         k, t = int(meta["K"]), int(meta["T"])
         r = table.num_rows
         trajs = _fixed_list_values(table.column("trajs"), k * t * 2).reshape(r, k, t, 2)
         probs = _fixed_list_values(table.column("probs"), k).reshape(r, k)
+        provenance = Provenance.from_dict(meta["provenance"])
+        bad = ~np.isfinite(probs).all(1) if broken_probs else np.zeros(r, dtype=bool)
+        if bad.any():  # copies: the arrays read are read-only views of the Arrow buffers
+            trajs, probs = trajs.copy(), probs.copy()
+            trajs[bad], probs[bad] = np.nan, 0.0
+            provenance = Provenance(**{**provenance.to_dict(), "extra": {
+                **provenance.extra, "non_finite_probs_rows": int(bad.sum())}})
         return cls(
             _string_values(table.column("scenario_id")),
             _string_values(table.column("track_id")),
             table.column("category").to_numpy().astype(np.int8, copy=False),
             trajs,
             probs,
-            Provenance.from_dict(meta["provenance"]),
+            provenance,
         )
 
 

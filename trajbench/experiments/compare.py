@@ -10,7 +10,7 @@ loses:
 * **hardest scenes**: mean minFDE6 over the top 1-5 % of scenes ranked by that same
   constant-velocity error (oracle-free, so no model is favoured by regression to the mean).
 
-Written to ``leaderboards/results/compare-<dataset>-<scale>.md`` and ``.json``, with
+Written to ``WORKDIR/results/compare-<dataset>-<scale>.md`` and ``.json``, with
 side-by-side scene plots of the same scenes (the hardest by constant-velocity error) for every
 predictor, ``compare-<dataset>-<scale>-scene-<i>.png``.
 """

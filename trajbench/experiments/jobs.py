@@ -100,7 +100,7 @@ def resolved_config(predictor: str, overrides: dict[str, Any]) -> dict[str, Any]
     entry = PREDICTORS.get(predictor)
     if entry.config is None or not is_dataclass(entry.config):
         return dict(overrides)
-    return asdict(entry.config(**overrides))
+    return asdict(entry.config(**entry.check(overrides)))
 
 
 def _slug(text: str) -> str:

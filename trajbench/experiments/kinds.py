@@ -141,6 +141,7 @@ def ensemble_metrics(done: list[Job], source: DataSource, workdir: Path,
     """Score of the K-means ensemble of the jobs' stores (cached by the member job ids)."""
     from trajbench.evaluation.ensemble_stores import ensemble_stores
     from trajbench.evaluation.ground_truth import load_ground_truth
+    from trajbench.evaluation.results import dumps_strict, restore_non_finite
     from trajbench.evaluation.scoring import score_store
     from trajbench.evaluation.store import PredictionStore
     from trajbench.io import atomic_write_text, stable_digest
@@ -150,7 +151,7 @@ def ensemble_metrics(done: list[Job], source: DataSource, workdir: Path,
     out = Path(workdir) / "ensembles" / key
     metrics_path = out / "metrics.json"
     if metrics_path.is_file():
-        return json.loads(metrics_path.read_text())
+        return restore_non_finite(json.loads(metrics_path.read_text()))
     stores = [PredictionStore.read(j.store) for j in done]
     ensemble = ensemble_stores(stores)
     ensemble.write(out / "predictions.parquet")
@@ -160,7 +161,7 @@ def ensemble_metrics(done: list[Job], source: DataSource, workdir: Path,
                                  scenario_ids=list(ensemble.scenarios()), progress=progress)
     protocol = "av1" if adapter.data_format(source.root, split) == "av1" else "av2"
     scored = score_store(ensemble, truth, protocol=protocol)
-    atomic_write_text(metrics_path, json.dumps(scored, indent=1, default=float))
+    atomic_write_text(metrics_path, dumps_strict(scored, indent=1))
     return scored
 
 

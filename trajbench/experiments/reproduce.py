@@ -25,7 +25,6 @@ from trajbench.experiments.jobs import DataSource, Job, plan
 from trajbench.experiments.kinds import KINDS, AggregateContext
 from trajbench.experiments.launchers import JobOutcome, Launcher, LocalLauncher
 from trajbench.experiments.specs import (
-    LEADERBOARDS,
     SCALES,
     Scale,
     TableSpec,
@@ -47,8 +46,13 @@ class ReproduceSetup:
     scale: Scale = SCALES["smoke"]
     seeds: int | None = None
     workdir: Path = Path("trajbench-work")
-    results_dir: Path = LEADERBOARDS / "results"
+    #: where tables are written (None: ``workdir/results``; never into the installed package)
+    results: Path | None = None
     progress: bool = True
+
+    @property
+    def results_dir(self) -> Path:
+        return Path(self.results) if self.results is not None else Path(self.workdir) / "results"
 
     def stem(self, table: str) -> str:
         """The results file name (without suffix) of `table`."""

@@ -10,16 +10,24 @@ and a scale into jobs.
 
 from __future__ import annotations
 
+import importlib.resources
 import os
 import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+
 #: the folder with the table specs and ``published.toml`` (a source checkout's ``leaderboards/``)
-LEADERBOARDS = Path(
-    os.environ.get("TRAJBENCH_LEADERBOARDS", Path(__file__).resolve().parents[2] / "leaderboards")
-)
+def _leaderboards() -> Path:
+    """``$TRAJBENCH_LEADERBOARDS``, else the package data of ``trajbench.leaderboards`` (the
+    source checkout's ``leaderboards/`` in an editable install, site-packages in a wheel)."""
+    if os.environ.get("TRAJBENCH_LEADERBOARDS"):
+        return Path(os.environ["TRAJBENCH_LEADERBOARDS"])
+    return Path(str(importlib.resources.files("trajbench.leaderboards")))
+
+
+LEADERBOARDS = _leaderboards()
 
 
 @dataclass(frozen=True)

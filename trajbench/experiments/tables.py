@@ -9,7 +9,6 @@ protocol on the paper's dataset, plainly that the numbers are not comparable wit
 
 from __future__ import annotations
 
-import json
 import math
 import platform
 import subprocess
@@ -20,6 +19,7 @@ from typing import Any
 import torch
 from tabulate import tabulate
 
+from trajbench.evaluation.results import dumps_strict
 from trajbench.io import atomic_write_text
 
 #: how metric names appear in table headers
@@ -192,7 +192,7 @@ def write_table(result: TableResult, out_dir: Path, stem: str) -> tuple[Path, Pa
     out_dir.mkdir(parents=True, exist_ok=True)
     md, js = out_dir / f"{stem}.md", out_dir / f"{stem}.json"
     atomic_write_text(md, to_markdown(result))
-    atomic_write_text(js, json.dumps(result.to_json(), indent=1))
+    atomic_write_text(js, dumps_strict(result.to_json(), indent=1))  # strict JSON
     return md, js
 
 

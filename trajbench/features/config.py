@@ -11,6 +11,7 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Literal
 
+from trajbench.config_fields import check_fields
 from trajbench.io import stable_digest
 
 Layout = Literal["av1", "av2"]
@@ -67,7 +68,10 @@ class FeatureConfig:
 
     @classmethod
     def for_dataset(cls, dataset: str, **overrides) -> FeatureConfig:
-        """The preset for a scene's ``meta.dataset`` ("av1" → AV1 layout, anything else → AV2)."""
+        """The preset for a scene's ``meta.dataset`` ("av1" → AV1 layout, anything else → AV2).
+
+        `overrides` are checked against the field types first (`ConfigValueError`)."""
+        overrides = check_fields(cls, overrides, "--set", "the feature config")
         return cls.av1(**overrides) if dataset == "av1" else cls.av2(**overrides)
 
     @property

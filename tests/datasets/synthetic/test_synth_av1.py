@@ -152,3 +152,53 @@ def test_av1_loads_with_the_av1_adapter(av1_out: tuple[Path, SynthReport]) -> No
             assert scene.tracks.valid[scene.focal_index].all()
             assert len(scene.map.lanes) > 5 and scene.map.raster is not None
             assert scene.map.raster.is_drivable(scene.tracks.positions[scene.focal_index]).all()
+
+
+def _arc_midpoint(xy: np.ndarray) -> np.ndarray:
+    """The point halfway along a polyline ``[P, 2]`` (by arc length)."""
+    cum = np.r_[0.0, np.cumsum(np.hypot(*np.diff(xy, axis=0).T))]
+    return np.array([np.interp(cum[-1] / 2, cum, xy[:, 0]), np.interp(cum[-1] / 2, cum, xy[:, 1])])
+
+
+def test_av1_vector_map_follows_the_official_loader_conventions(
+    av1_out: tuple[Path, SynthReport],
+) -> None:
+    """What argoverse-api's ``load_lane_segments_from_xml`` (and the reference preprocessing on
+    top of it) relies on: root children are only ``node`` / ``way``, read in document order, so
+    every node comes before the ways that use it; nodes are 2-D (``id``, ``x``, ``y``; a
+    ``height`` would make every centerline ``[P, 3]``); a way's children are ``tag`` (``k`` then
+    ``v``) or ``nd`` (``ref``); successors start where the lane ends; left / right neighbours lie
+    on their side of the lane."""
+    map_dir = av1_out[0] / "map_files"
+    for city, cid in CITIES.items():
+        root = ET.parse(map_dir / f"pruned_argoverse_{city}_{cid}_vector_map.xml").getroot()
+        seen: dict[int, tuple[float, float]] = {}
+        for child in root:
+            assert child.tag in ("node", "way"), child.tag
+            if child.tag == "node":
+                assert list(child.attrib) == ["id", "x", "y"], child.attrib  # no height
+                seen[int(child.get("id"))] = (float(child.get("x")), float(child.get("y")))
+                continue
+            for element in child:
+                keys = [k for k, _ in element.items()]
+                assert keys == (["k", "v"] if element.tag == "tag" else ["ref"]), element.items()
+                if element.tag == "nd":
+                    assert int(element.get("ref")) in seen  # defined before this way
+        _, lanes = _read_map(map_dir, city)
+        sides = {"l_neighbor_id": 1.0, "r_neighbor_id": -1.0}
+        checked = {"succ": 0, "l_neighbor_id": 0, "r_neighbor_id": 0}
+        for lane in lanes.values():
+            assert lane["xy"].shape[1] == 2
+            for s in lane["succ"]:
+                np.testing.assert_allclose(lanes[s]["xy"][0], lane["xy"][-1], rtol=0, atol=1e-6)
+                checked["succ"] += 1
+            direction = lane["xy"][-1] - lane["xy"][0]
+            direction /= np.hypot(*direction)
+            for key, sign in sides.items():
+                if lane[key] == "None":
+                    continue
+                offset = _arc_midpoint(lanes[int(lane[key])]["xy"]) - _arc_midpoint(lane["xy"])
+                cross = direction[0] * offset[1] - direction[1] * offset[0]  # > 0: to the left
+                assert sign * cross > 1.0, (city, key, cross)
+                checked[key] += 1
+        assert min(checked.values()) > 100, checked
