@@ -29,6 +29,18 @@ def av2_root(shared_data: Path) -> Path:
     return root
 
 
+@pytest.fixture(scope="session")
+def synthetic_av1_root(tmp_path_factory) -> Path:
+    """A small synthetic AV1 dataset with maps (8 train / 4 val scenes, seed 0), shared
+    read-only by the tests that train, plan or break things on real-format data."""
+    from trajbench.datasets.synthetic import generate
+
+    root = tmp_path_factory.mktemp("synthetic-av1") / "data"
+    generate("av1", root, 8, seed=0, split="train", progress=False)
+    generate("av1", root, 4, seed=0, split="val", progress=False)
+    return root
+
+
 @pytest.fixture(scope="module")
 def synth_root(tmp_path_factory) -> Path:
     """Six synthetic AV1-format val scenes (seed 11)."""

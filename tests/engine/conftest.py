@@ -29,13 +29,8 @@ def one_thread():
 
 
 @pytest.fixture(scope="session")
-def engine_data(tmp_path_factory) -> Path:
-    from trajbench.datasets.synthetic import generate
-
-    root = tmp_path_factory.mktemp("engine") / "data"
-    generate("av1", root, 8, seed=0, split="train", progress=False)
-    generate("av1", root, 4, seed=0, split="val", progress=False)
-    return root
+def engine_data(synthetic_av1_root: Path) -> Path:
+    return synthetic_av1_root
 
 
 @pytest.fixture(scope="session")

@@ -8,7 +8,6 @@ from pathlib import Path
 
 import pytest
 
-from trajbench.datasets.synthetic import generate
 from trajbench.engine.api import resolve_train
 from trajbench.engine.requests import EvalRequest, TrainRequest
 from trajbench.engine.runs import run_hash
@@ -17,11 +16,8 @@ from trajbench.experiments.specs import SCALES, load_table
 
 
 @pytest.fixture(scope="module")
-def data_root(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("jobs") / "data"
-    generate("av1", root, 4, seed=0, split="train", progress=False)
-    generate("av1", root, 2, seed=0, split="val", progress=False)
-    return root
+def data_root(synthetic_av1_root: Path) -> Path:
+    return synthetic_av1_root
 
 
 def _source(root: Path) -> DataSource:

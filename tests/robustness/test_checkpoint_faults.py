@@ -34,13 +34,8 @@ def ckpt_one_thread():
 
 
 @pytest.fixture(scope="module")
-def ckpt_data(tmp_path_factory) -> Path:
-    from trajbench.datasets.synthetic import generate
-
-    root = tmp_path_factory.mktemp("ckpt") / "data"
-    generate("av1", root, 8, seed=0, split="train", progress=False)
-    generate("av1", root, 4, seed=0, split="val", progress=False)
-    return root
+def ckpt_data(synthetic_av1_root: Path) -> Path:
+    return synthetic_av1_root
 
 
 def _train_args(root: Path, out: Path, *, epochs: int = 2, seed: int = 0) -> list[str]:
@@ -54,18 +49,24 @@ def _train_args(root: Path, out: Path, *, epochs: int = 2, seed: int = 0) -> lis
 
 
 @pytest.fixture(scope="module")
-def ckpt_run(ckpt_data: Path) -> Path:
+def ckpt_work(tmp_path_factory) -> Path:
+    """This module's own workdir (the data root is shared read-only with other tests)."""
+    return tmp_path_factory.mktemp("ckpt") / "work"
+
+
+@pytest.fixture(scope="module")
+def ckpt_run(ckpt_data: Path, ckpt_work: Path) -> Path:
     """The uninterrupted reference run (2 epochs, milestone copy epoch_001.pt)."""
-    out = ckpt_data.parent / "work" / "ref"
+    out = ckpt_work / "ref"
     assert main(_train_args(ckpt_data, out)) == 0
     assert (out / "epoch_001.pt").is_file() and is_done(out)
     return out
 
 
 @pytest.fixture(scope="module")
-def ckpt_other_run(ckpt_data: Path) -> Path:
+def ckpt_other_run(ckpt_data: Path, ckpt_work: Path) -> Path:
     """Another run (seed 1, 1 epoch) on the same data."""
-    out = ckpt_data.parent / "work" / "other"
+    out = ckpt_work / "other"
     assert main(_train_args(ckpt_data, out, epochs=1, seed=1)) == 0
     return out
 

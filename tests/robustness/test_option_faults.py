@@ -10,15 +10,11 @@ from pathlib import Path
 import pytest
 
 from trajbench.cli import main
-from trajbench.datasets.synthetic import generate
 
 
 @pytest.fixture(scope="module")
-def option_root(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("options") / "data"
-    generate("av1", root, 4, seed=0, split="train", progress=False)
-    generate("av1", root, 2, seed=0, split="val", progress=False)
-    return root
+def option_root(synthetic_av1_root: Path) -> Path:
+    return synthetic_av1_root
 
 
 def _fails(argv: list[str], capsys, message: str) -> str:
