@@ -1,6 +1,7 @@
 """DGFNet CPU speed: batch-1 and batch-16 forward, batch-16 training step, peak RSS.
 
-Usage: ``python benchmarks/dgfnet_speed.py --json OUT.json [--threads 2] [--repeats 5]``.
+Usage: ``python benchmarks/dgfnet_speed.py --json OUT.json [--threads 2] [--repeats 5]
+[--precision fp32|bf16] [--baseline] [--checkpoint-fusion]``.
 
 Inputs are random but well-formed padded batches (``tests/support/dgfnet_synthetic.py``) of
 fixed scene sizes (actors x lane segments): 16 scenes for the batch-16 numbers and one 15x123
@@ -16,6 +17,15 @@ dominates the reference's run time (section 10). The rest of the reference's ove
 loops, per-call NaN asserts) are not reproduced, so the baseline is a lower bound on the
 reference's time. Both variants run in the same process on the same inputs, so their ratio is
 meaningful on a shared machine.
+
+``--precision bf16`` times every variant twice in the same process, in fp32 and under bfloat16
+autocast (`trajbench.precision`: fp32 weights and Adam state, softmax over modes, difficulty
+masker and loss in fp32), the two taking turns within each repeat so that a change of load does
+not bias their ratio, and reports both: the fp32 keys as without it, the bf16 ones prefixed
+``bf16_``, the ratios ``bf16_vs_fp32_<key>`` (fp32 time / bf16 time: above 1, bf16 is faster)
+and the largest trajectory difference of the two in eval mode (``bf16_max_abs_diff``, metres).
+On a CPU without bf16 hardware it warns and runs (much slower). The JSON always records the
+CPU (model, torch's capability, the SIMD / bf16 flags of ``/proc/cpuinfo``) and the precisions.
 """
 
 from __future__ import annotations
@@ -32,6 +42,7 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
+from trajbench.precision import autocast, cpu_info, resolve, upcast
 from trajbench.predictors.dgfnet import DGFNet, DGFNetConfig
 from trajbench.predictors.dgfnet.fusion import FusionNet
 
@@ -105,14 +116,18 @@ def reference_style_fusion(self: FusionNet, actors, lanes, agent_mask, lane_mask
     return torch.stack(outs)
 
 
-def _median_time(fn, repeats: int) -> float:
-    fn()  # warm-up
-    times = []
+def _median_times(fns: dict, repeats: int) -> dict:
+    """Median run time of each function after one warm-up run each, the functions taking
+    turns in every repeat."""
+    for fn in fns.values():
+        fn()  # warm-up
+    times: dict = {name: [] for name in fns}
     for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+        for name, fn in fns.items():
+            start = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - start)
+    return {name: statistics.median(t) for name, t in times.items()}
 
 
 def _peak_rss_mib() -> float:
@@ -135,7 +150,14 @@ def main(argv: list[str] | None = None) -> dict:
         action="store_true",
         help="build the model with checkpoint_fusion=True (less memory in training)",
     )
+    parser.add_argument(
+        "--precision",
+        choices=("fp32", "bf16"),
+        default="fp32",
+        help="bf16: time fp32 and bf16 autocast in the same process and report both",
+    )
     args = parser.parse_args(argv)
+    precisions = ["fp32"] if args.precision == "fp32" else ["fp32", resolve("bf16", "cpu")]
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     model = DGFNet(DGFNetConfig(checkpoint_fusion=args.checkpoint_fusion))
@@ -146,26 +168,39 @@ def main(argv: list[str] | None = None) -> dict:
     variants = [("", FusionNet.forward)]
     if args.baseline:
         variants.append(("baseline_", reference_style_fusion))
+    keys = ("fwd_b1", "fwd_b16", "train_step_b16")
+    tags = {p: "" if p == "fp32" else f"{p}_" for p in precisions}
     for prefix, fusion_forward in variants:
         FusionNet.forward = fusion_forward
-        result.update(_measure(model, b1, b16, args.repeats, prefix))
+        result.update(_measure(model, b1, b16, args.repeats, prefix, tags))
     FusionNet.forward = variants[0][1]
-    if args.baseline:
-        with torch.no_grad():
-            model.eval()
-            ours = model(b16).trajs
+    for precision, tag in tags.items():
+        if args.baseline:
+            ours = _trajs(model, b16, precision)
             FusionNet.forward = reference_style_fusion
-            base = model(b16).trajs
+            base = _trajs(model, b16, precision)
             FusionNet.forward = variants[0][1]
-        result["baseline_max_abs_diff"] = float((ours - base)[b16["agents", "mask"]].abs().max())
-        for key in ("fwd_b1", "fwd_b16", "train_step_b16"):
-            result[f"speedup_{key}"] = result[f"baseline_{key}"] / result[key]
+            result[f"{tag}baseline_max_abs_diff"] = float(
+                (ours - base)[b16["agents", "mask"]].abs().max()
+            )
+            for key in keys:
+                result[f"{tag}speedup_{key}"] = result[f"{tag}baseline_{key}"] / result[tag + key]
+        if tag:
+            diff = _trajs(model, b16, precision) - _trajs(model, b16, "fp32")
+            result[f"{tag}max_abs_diff"] = float(diff[b16["agents", "mask"]].abs().max())
+            for prefix, _ in variants:
+                for key in keys:
+                    result[f"{tag}vs_fp32_{prefix}{key}"] = (
+                        result[prefix + key] / result[tag + prefix + key]
+                    )
     result.update(
         {
             "peak_rss_mib": _peak_rss_mib(),
             "threads": args.threads,
             "checkpoint_fusion": args.checkpoint_fusion,
             "repeats": args.repeats,
+            "precision": precisions,
+            "cpu": cpu_info().to_dict(),
             "torch": torch.__version__,
             "machine": platform.machine(),
             "sizes_b16": SIZES_B16,
@@ -178,34 +213,49 @@ def main(argv: list[str] | None = None) -> dict:
     return result
 
 
-def _measure(model: DGFNet, b1, b16, repeats: int, prefix: str) -> dict:
+def _trajs(model: DGFNet, batch, precision: str) -> torch.Tensor:
+    """Eval-mode trajectories of `model` on `batch` in `precision`, as fp32."""
+    model.eval()
+    with torch.no_grad(), autocast(precision, "cpu"):
+        return upcast(model(batch).trajs)
+
+
+def _measure(model: DGFNet, b1, b16, repeats: int, prefix: str, tags: dict[str, str]) -> dict:
+    """Median times of the three workloads in every precision of `tags` (precision → key
+    prefix); the precisions alternate within each repeat, so that a change of the machine's load
+    during the run does not bias their ratio."""
     model.eval()
 
-    def forward(batch):
+    def forward(batch, precision: str):
         def run() -> None:
-            with torch.no_grad():
+            with torch.no_grad(), autocast(precision, "cpu"):
                 model(batch)
 
         return run
 
-    fwd_b1 = _median_time(forward(b1), 5 * repeats)
-    fwd_b16 = _median_time(forward(b16), repeats)
-
-    model.train()
-    opt = torch.optim.Adam(model.parameters(), lr=1e-4)
-
-    def train_step() -> None:
-        loss = model.loss(model(b16), b16)["loss"]
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-
-    train_b16 = _median_time(train_step, repeats)
-    return {
-        f"{prefix}fwd_b1": fwd_b1,
-        f"{prefix}fwd_b16": fwd_b16,
-        f"{prefix}train_step_b16": train_b16,
+    times = {
+        "fwd_b1": _median_times({p: forward(b1, p) for p in tags}, 5 * repeats),
+        "fwd_b16": _median_times({p: forward(b16, p) for p in tags}, repeats),
     }
+    model.train()
+
+    def train_step(precision: str):
+        opt = torch.optim.Adam(model.parameters(), lr=1e-4)
+
+        def run() -> None:
+            with autocast(precision, "cpu"):  # the forward only; loss and backward outside
+                forecast = model(b16)
+            if precision != "fp32":
+                forecast = upcast(forecast)
+            loss = model.loss(forecast, b16)["loss"]
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+
+        return run
+
+    times["train_step_b16"] = _median_times({p: train_step(p) for p in tags}, repeats)
+    return {f"{tags[p]}{prefix}{key}": t[p] for key, t in times.items() for p in tags}
 
 
 if __name__ == "__main__":

@@ -35,6 +35,7 @@ from trajbench.losses import (
     smooth_l1_regression,
     winner_take_all,
 )
+from trajbench.precision import at_least_fp32
 from trajbench.predictors.modules import ActorEncoder, group_norm
 from trajbench.registry import PREDICTORS
 
@@ -390,7 +391,9 @@ class LaneGCN(Predictor):
         trajs[a_mask] = local
         logits = scores.new_zeros(b, a, k)
         logits[a_mask] = scores
-        probs = torch.softmax(logits, dim=-1)  # padded slots: uniform
+        # softmax over modes in fp32 under bf16 autocast (CPU autocast would run it in bf16);
+        # a no-op in fp32. Padded slots: uniform
+        probs = torch.softmax(at_least_fp32(logits), dim=-1)
         return Forecast(trajs=trajs, probs=probs, extras={"scores": logits})
 
     def loss(self, forecast: Forecast, batch: TensorDict) -> dict[str, torch.Tensor]:
@@ -398,9 +401,11 @@ class LaneGCN(Predictor):
         mask = batch["agents", "mask"].bool()
         cos, sin = _unit(batch["agents", "vecs"][mask])
         valid = batch["agents", "future_mask"][mask].bool()
-        traj = _rotate(forecast.trajs[mask], cos[:, None, None], sin[:, None, None])
+        # the loss in fp32 when the forward ran under bf16 autocast (no-ops for fp32 / fp64)
+        trajs, scores = at_least_fp32(forecast.trajs), at_least_fp32(forecast.extras["scores"])
+        traj = _rotate(trajs[mask], cos[:, None, None], sin[:, None, None])
         gt = _rotate(batch["agents", "future"][mask].to(traj.dtype), cos[:, None], sin[:, None])
-        return lanegcn_loss(forecast.extras["scores"][mask], traj, gt, valid, self.config)
+        return lanegcn_loss(scores[mask], traj, gt, valid, self.config)
 
 
 def lanegcn_loss(

@@ -12,6 +12,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from trajbench.precision import at_least_fp32
+
 
 class ResMLP(nn.Module):
     """Residual MLP: ``out = layer2([ReLU(norm(layer1(x))); x])`` with hidden width = input."""
@@ -78,7 +80,9 @@ class FinalDecoder(_EndpointDecoder):
 
     def forward(self, feat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         trajs, mode_input = self.decode(feat)
-        probs = torch.softmax(self.cls(mode_input).squeeze(-1), dim=-1)
+        # softmax over modes in fp32 under bf16 autocast (CPU autocast would run it in bf16 and
+        # quantise the probabilities the max-margin loss and brier-minFDE use); a no-op in fp32
+        probs = torch.softmax(at_least_fp32(self.cls(mode_input).squeeze(-1)), dim=-1)
         return trajs, probs
 
 
@@ -95,6 +99,8 @@ class FutureEncoder(nn.Module):
 
 def difficulty_keep(trajs: torch.Tensor, tau: float) -> torch.Tensor:
     """``[B, A]`` bool: mean distance of the K endpoints from their mean is at most `tau`."""
-    end = trajs[..., -1, :]  # [B, A, K, 2]
+    # the spread and its comparison with tau in fp32 under bf16 autocast (bf16 resolves a
+    # spread near 5 m to 0.03 m only, enough to flip decisions); a no-op in fp32
+    end = at_least_fp32(trajs[..., -1, :])  # [B, A, K, 2]
     spread = torch.linalg.vector_norm(end - end.mean(dim=2, keepdim=True), dim=-1).mean(dim=-1)
     return spread <= tau

@@ -20,6 +20,7 @@ from torch import nn
 
 from trajbench.forecast import Forecast, Predictor
 from trajbench.losses import DGFNetLossConfig, dgfnet_loss
+from trajbench.precision import at_least_fp32
 from trajbench.predictors.modules import ActorEncoder
 
 from .attention import QueryInteraction, SceneInteraction
@@ -150,12 +151,15 @@ class DGFNet(Predictor):
     def loss(self, forecast: Forecast, batch: TensorDict) -> dict[str, torch.Tensor]:
         """The reference loss (`trajbench.losses.dgfnet_loss`) over the real agents."""
         mask = batch["agents", "mask"].bool()
+        # the loss in fp32 when the forward ran under bf16 autocast (no-ops for fp32 / fp64)
+        probs, trajs = at_least_fp32(forecast.probs), at_least_fp32(forecast.trajs)
         first = forecast.extras.get("first_stage")
+        first = None if first is None else at_least_fp32(first)
         return dgfnet_loss(
-            forecast.probs[mask],
-            forecast.trajs[mask],
+            probs[mask],
+            trajs[mask],
             None if first is None else first[mask],
-            batch["agents", "future"][mask].to(forecast.trajs.dtype),
+            batch["agents", "future"][mask].to(trajs.dtype),
             batch["agents", "future_mask"][mask].bool(),
             is_focal=batch["agents", "category"][mask] == FOCAL
             if ("agents", "category") in batch.keys(include_nested=True)

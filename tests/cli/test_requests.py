@@ -23,21 +23,22 @@ TRAIN_CASES = [
         overrides={"tau": 7.0, "dropout": 0, "dm": False, "sizes": [48, 60], "name": "x=y",
                    "nothing": None},
         epochs=6, batch_size=4, lr_milestones=(0.0, 3.0, 5.0), lr_values=(1e-3, 1e-3, 3e-4),
-        mirror=None, val_schedule="every", limit_train=256, limit_val=64,
+        mirror=None, val_schedule="every", precision="bf16", limit_train=256, limit_val=64,
         workdir=Path("/w"), cache=Path("/w/cache"), device="cpu", threads=2, workers=1,
         keep_milestones=False, force=True, progress=False),
     TrainRequest(predictor="lanegcn", dataset="av2", root=Path("r"), seed=0, out=Path("o"),
-                 mirror="reference", lr_values=(0.1 + 0.2, 1 / 3)),
+                 mirror="reference", lr_values=(0.1 + 0.2, 1 / 3), precision="auto"),
 ]
 
 EVAL_CASES = [
     EvalRequest(out=Path("e"), run=Path("runs/a")),
     EvalRequest(out=Path("/e v"), split="test", run=Path("runs/a"), checkpoint="last",
                 root=Path("/moved/data"), limit=10, cache=Path("c"), batch_size=4,
-                device="cuda", threads=1, progress=False),
+                device="cuda", precision="bf16", threads=1, progress=False),
     EvalRequest(out=Path("cv"), predictor="constant_velocity", dataset="av2",
                 root=Path("data/av2"), options={"map_radius": 20, "reader": "av2"},
-                overrides={"future_steps": 60, "k": 6.0, "on": True}, checkpoint="best"),
+                overrides={"future_steps": 60, "k": 6.0, "on": True}, checkpoint="best",
+                precision="auto"),
 ]
 
 
@@ -79,6 +80,21 @@ def test_unknown_keys_and_malformed_pairs_are_refused():
         parse_assignments(["bogus=1"], "--set", fields_of=FeatureConfig)
     with pytest.raises(UsageError, match="--option: expected KEY=VALUE"):
         parse_assignments(["map_radius"], "--option")
+
+
+def test_every_precision_round_trips_and_fp32_is_left_out():
+    for precision in ("fp32", "bf16", "auto"):
+        for request in (TrainRequest(predictor="dgfnet", dataset="av1", root=Path("r"), seed=0,
+                                     out=Path("o"), precision=precision),
+                        EvalRequest(out=Path("e"), run=Path("r"), precision=precision)):
+            argv = to_argv(request)
+            assert ("--precision" in argv) == (precision != "fp32")
+            assert from_argv(argv) == request
+    with pytest.raises(ValueError, match="unknown precision 'fp16'"):
+        TrainRequest(predictor="dgfnet", dataset="av1", root=Path("r"), seed=0, out=Path("o"),
+                     precision="fp16")
+    with pytest.raises(SystemExit):
+        from_argv(["eval", "--run", "r", "--out", "e", "--precision", "fp16"])
 
 
 def test_an_eval_request_needs_a_run_or_a_predictor():

@@ -14,6 +14,7 @@ from trajbench.cli.options import (
     parse_assignments,
     store_path,
 )
+from trajbench.cli.train import add_precision_argument
 from trajbench.engine.requests import EvalRequest
 
 _DEFAULTS = EvalRequest(out=Path(), run=Path())
@@ -28,7 +29,8 @@ def eval_request(args: argparse.Namespace) -> EvalRequest:
         options=parse_assignments(args.option, "--option"),
         overrides=parse_assignments(args.set, "--set"), limit=args.limit,
         cache=Path(args.cache) if args.cache else None, batch_size=args.batch_size,
-        device=args.device, threads=args.threads, progress=not args.no_progress)
+        device=args.device, precision=args.precision, threads=args.threads,
+        progress=not args.no_progress)
 
 
 def eval_argv(request: EvalRequest) -> list[str]:
@@ -48,6 +50,7 @@ def eval_argv(request: EvalRequest) -> list[str]:
     for flag, value, default in (("--limit", r.limit, None), ("--cache", r.cache, None),
                                  ("--batch-size", r.batch_size, d.batch_size),
                                  ("--device", r.device, d.device),
+                                 ("--precision", r.precision, d.precision),
                                  ("--threads", r.threads, None)):
         if value != default:
             argv += [flag, str(value)]
@@ -173,6 +176,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--cache", help="feature cache root (default: beside the run / output)")
     p.add_argument("--batch-size", type=int, default=_DEFAULTS.batch_size)
     p.add_argument("--device", default=_DEFAULTS.device)
+    add_precision_argument(p, "the forward passes (recorded in the provenance and metrics)")
     p.add_argument("--threads", type=int)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_eval, to_request=eval_request)

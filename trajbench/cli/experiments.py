@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from trajbench.cli.options import add_option_argument, parse_assignments
+from trajbench.cli.train import add_precision_argument
 
 
 def _setup(args: argparse.Namespace):
@@ -21,7 +22,7 @@ def _setup(args: argparse.Namespace):
         dataset=args.dataset, root=Path(args.root) if args.root else None,
         options=parse_assignments(args.option, "--option"), scale=scale, seeds=args.seeds,
         workdir=Path(args.workdir), results=Path(args.results) if args.results else None,
-        progress=not args.no_progress,
+        progress=not args.no_progress, precision=args.precision,
     )
 
 
@@ -89,6 +90,9 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch-size", type=int, help="override the scale's batch size")
     p.add_argument("--train-scenes", type=int, help="override the synthetic train size")
     p.add_argument("--val-scenes", type=int, help="override the synthetic val size")
+    add_precision_argument(p, "every training run and evaluation (auto is resolved on this "
+                              "machine when the table is planned; a bf16 run has its own run "
+                              "id and results file)")
     p.add_argument("--plan", action="store_true",
                    help="print one shell command per pending run instead of running "
                         "(same as --launcher plan)")

@@ -15,7 +15,7 @@ from trajbench.cli.options import (
     parse_assignments,
     parse_floats,
 )
-from trajbench.engine.requests import MIRROR_MODES, VAL_SCHEDULES, TrainRequest
+from trajbench.engine.requests import MIRROR_MODES, PRECISIONS, VAL_SCHEDULES, TrainRequest
 
 TRAIN_EPILOG = """\
 examples:
@@ -43,7 +43,7 @@ def train_request(args: argparse.Namespace) -> TrainRequest:
         batch_size=args.batch_size, lr_milestones=parse_floats(args.lr_milestones),
         lr_values=parse_floats(args.lr_values),
         mirror=None if args.mirror == "none" else args.mirror, val_schedule=args.val_schedule,
-        limit_train=args.limit_train, limit_val=args.limit_val,
+        precision=args.precision, limit_train=args.limit_train, limit_val=args.limit_val,
         workdir=Path(args.workdir) if args.workdir else None,
         cache=Path(args.cache) if args.cache else None, device=args.device,
         threads=args.threads, workers=args.workers, keep_milestones=not args.no_milestones,
@@ -60,6 +60,7 @@ def train_argv(request: TrainRequest) -> list[str]:
     for flag, value, default in (("--epochs", r.epochs, d.epochs),
                                  ("--batch-size", r.batch_size, d.batch_size),
                                  ("--val-schedule", r.val_schedule, d.val_schedule),
+                                 ("--precision", r.precision, d.precision),
                                  ("--limit-train", r.limit_train, None),
                                  ("--limit-val", r.limit_val, None),
                                  ("--workdir", r.workdir, None), ("--cache", r.cache, None),
@@ -104,6 +105,15 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def add_precision_argument(p: argparse.ArgumentParser, what: str) -> None:
+    """``--precision fp32|bf16|auto`` (shared by train, eval, reproduce and compare)."""
+    p.add_argument("--precision", choices=PRECISIONS, default="fp32",
+                   help=f"numeric precision of {what}: fp32 (default); bf16: bfloat16 autocast "
+                        "with fp32 weights, for CUDA and CPUs with AMX-BF16 / AVX512-BF16 "
+                        "(elsewhere it warns and runs much slower); auto: bf16 where the "
+                        "hardware has it, else fp32")
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "train", help="train a predictor (reference recipe; resumable; torchrun for DDP)",
@@ -132,6 +142,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--val-schedule", choices=VAL_SCHEDULES, default=_DEFAULTS.val_schedule,
                    help="every epoch; reference: every 2 epochs and every epoch from 25, best "
                         "from 25; auto: every for runs under 50 epochs, else reference")
+    add_precision_argument(p, "training (part of the run id when not fp32)")
     p.add_argument("--limit-train", type=int, default=None, help="first N train scenarios")
     p.add_argument("--limit-val", type=int, default=None, help="first N val scenarios")
     p.add_argument("--workdir", default=None, help="shared folder (default: RUN_DIR's parent)")

@@ -20,15 +20,19 @@ from trajbench.engine.runs import RunSpec, load_model, make_spec
 from trajbench.evaluation.store import Provenance
 from trajbench.features.config import FeatureConfig
 from trajbench.io import stable_digest
+from trajbench.precision import resolve as resolve_precision
 from trajbench.registry import PREDICTORS, build_adapter
 
 
 def resolve_train(request: TrainRequest, world_size: int | None = None) -> RunSpec:
     """The `RunSpec` of `request` (checks predictor, data and recipe; writes nothing).
 
-    `world_size`: the number of processes (default: from the torchrun environment)."""
+    `world_size`: the number of processes (default: from the torchrun environment). The
+    precision is resolved for ``request.device`` here (``auto`` → what this machine's hardware
+    supports), so the run id says what runs."""
     if world_size is None:
         _, world_size, _ = env_world()
+    precision = resolve_precision(request.precision, request.device)
     return make_spec(
         request.predictor, request.dataset, request.root, seed=request.seed,
         options=dict(request.options), overrides=dict(request.overrides), epochs=request.epochs,
@@ -36,7 +40,8 @@ def resolve_train(request: TrainRequest, world_size: int | None = None) -> RunSp
         lr_milestones=list(request.lr_milestones) if request.lr_milestones else None,
         lr_values=list(request.lr_values) if request.lr_values else None,
         mirror=request.mirror, val_schedule=request.val_schedule,
-        limit_train=request.limit_train, limit_val=request.limit_val, world_size=world_size)
+        limit_train=request.limit_train, limit_val=request.limit_val, world_size=world_size,
+        precision=precision)
 
 
 def train(request: TrainRequest) -> TrainResult:
@@ -67,12 +72,16 @@ def horizon_overrides(predictor: str, overrides: dict[str, Any], layout: str) ->
 
 
 def evaluation_id(predictor: str, config: dict[str, Any], feature_config: dict[str, Any],
-                  data: str, seed: int, split: str) -> str:
+                  data: str, seed: int, split: str, precision: str = "fp32") -> str:
     """The id of an evaluation without a training run: the hash of what determines its result
-    (resolved predictor config, feature config, data fingerprint, seed, split)."""
-    return stable_digest({"predictor": predictor, "config": config,
-                          "feature_config": feature_config, "data": data, "seed": seed,
-                          "split": split})
+    (resolved predictor config, feature config, data fingerprint, seed, split, and the concrete
+    precision when it is not fp32: fp32 ids are the ones from before precisions existed)."""
+    fields_: dict[str, Any] = {"predictor": predictor, "config": config,
+                               "feature_config": feature_config, "data": data, "seed": seed,
+                               "split": split}
+    if precision != "fp32":
+        fields_["precision"] = precision
+    return stable_digest(fields_)
 
 
 def evaluate(request: EvalRequest) -> EvalResult:
@@ -80,10 +89,14 @@ def evaluate(request: EvalRequest) -> EvalResult:
 
     With ``run``: the run's predictor at ``checkpoint``, on the run's dataset (``root`` may point
     to the same data elsewhere). Without: ``predictor`` built from its defaults plus
-    ``overrides`` (the data's horizon for training-free predictors)."""
+    ``overrides`` (the data's horizon for training-free predictors). The forward passes run in
+    ``request.precision`` resolved for ``request.device``; the provenance (in the store and in
+    ``metrics.json``) records it under ``extra["precision"]``, and a run's training precision
+    under ``extra["train_precision"]``."""
     if request.threads:
         torch.set_num_threads(request.threads)
     out = Path(request.out)
+    precision = resolve_precision(request.precision, request.device)
     if request.run is not None:
         model, info = load_model(request.run, request.checkpoint, device=request.device)
         spec = info.spec
@@ -94,7 +107,9 @@ def evaluate(request: EvalRequest) -> EvalResult:
         provenance = Provenance(spec.dataset, request.split, spec.predictor,
                                 run_id=info.run_id, checkpoint=str(info.checkpoint),
                                 config_hash=info.run_id,
-                                extra={"epoch": info.epoch, "seed": spec.seed})
+                                extra={"epoch": info.epoch, "seed": spec.seed,
+                                       "precision": precision,
+                                       "train_precision": spec.precision})
         cache = Path(request.cache) if request.cache else Path(request.run).resolve().parent / \
             "cache"
     else:
@@ -111,7 +126,8 @@ def evaluate(request: EvalRequest) -> EvalResult:
         provenance = Provenance(request.dataset, request.split, request.predictor,
                                 config_hash=stable_digest(
                                     {"predictor": request.predictor, "overrides": overrides},
-                                    12))
+                                    12), extra={"precision": precision})
         cache = Path(request.cache) if request.cache else out.resolve().parent / "cache"
     return evaluate_model(model, provenance, adapter, root, out, cache, limit,
-                          request.batch_size, request.device, progress=request.progress)
+                          request.batch_size, request.device, progress=request.progress,
+                          precision=precision)

@@ -7,7 +7,9 @@ One call of `train_run` runs (or resumes, or skips) the run described by a `RunS
    ``(seed, rank, epoch)`` (dropout differs per rank; resume is exact without replaying RNG);
 2. this rank's slice of the ``(seed, epoch)``-shuffled global batches (`engine.data`), mirror
    draws per ``(seed, epoch, scene index)``; one optimizer step per batch, losses logged per step
-   (mean over ranks);
+   (mean over ranks); the forward pass runs in the spec's precision
+   (`trajbench.precision.autocast`: nothing for fp32, bf16 autocast otherwise), the loss and
+   backward outside it on fp32 outputs; weights and Adam's state are fp32 either way;
 3. validation when the schedule says so (always on the final epoch); best = lowest
    ``brier_min_fde_k6`` among eligible epochs;
 4. rank 0 writes ``best.pt`` (when improved), then ``last.pt``, then the milestone copy, each
@@ -58,6 +60,8 @@ from trajbench.features.augment import MirrorMode
 from trajbench.features.config import FeatureConfig
 from trajbench.forecast import Predictor
 from trajbench.io import atomic_write_text, remove_stale_temp_files
+from trajbench.precision import autocast, upcast
+from trajbench.precision import resolve as resolve_precision
 from trajbench.registry import build_adapter
 
 logger = logging.getLogger(__name__)
@@ -214,7 +218,8 @@ def _finish(run_dir: Path, spec: RunSpec, state: TrainState, seconds: float) -> 
     best = state.best
     metrics = {
         "run_id": run_hash(spec), "predictor": spec.predictor, "dataset": spec.dataset,
-        "seed": spec.seed, "epochs": spec.epochs, "best_metric": BEST_METRIC,
+        "seed": spec.seed, "epochs": spec.epochs, "precision": spec.precision,
+        "best_metric": BEST_METRIC,
         "best_epoch": best["epoch"], "best": best["metrics"],
         "final_epoch": final["epoch"] if final else None, "final": final["val"] if final else None,
         "train_loss_final": history[-1]["train_loss"] if history else None,
@@ -269,6 +274,8 @@ class TrainContext:
     milestones: set[int]
     #: where the run resumed (`_resume`), written into the next epoch line of the log once
     resumed_from: dict[str, Any] | None = None
+    #: of the forward passes (the spec's: ``fp32`` or ``bf16``)
+    precision: str = "fp32"
 
 
 def train_run(spec: RunSpec, run_dir: str | Path, *, workdir: str | Path | None = None,
@@ -374,7 +381,9 @@ def _train(spec: RunSpec, run_dir: Path, workdir: Path, cache_root: Path | None,
         num_workers=num_workers, log=log, board=_tensorboard(run_dir, main, state.global_step),
         show=progress and main,
         milestones=milestone_epochs(spec.epochs) if keep_milestones else set(),
-        resumed_from=resumed[0] if resumed is not None else None)
+        resumed_from=resumed[0] if resumed is not None else None,
+        # concrete already; rank 0 warns when the spec says bf16 and this device lacks it
+        precision=resolve_precision(spec.precision, info.device, warn=main))
     try:
         for epoch in range(state.epoch, spec.epochs):
             summary = _run_epoch(ctx, state, epoch)
@@ -407,7 +416,11 @@ def _run_epoch(ctx: TrainContext, state: TrainState, epoch: int) -> dict[str, An
                total=len(batches), desc=f"epoch {epoch + 1}/{spec.epochs}", disable=not ctx.show)
     for batch in bar:
         batch = _batch_to(batch, info.device)
-        losses = ctx.model.loss(ctx.ddp_model(batch), batch)
+        with autocast(ctx.precision, info.device):
+            forecast = ctx.ddp_model(batch)
+        if ctx.precision != "fp32":
+            forecast = upcast(forecast)  # the loss in fp32 (`trajbench.precision`)
+        losses = ctx.model.loss(forecast, batch)
         ctx.optimizer.zero_grad(set_to_none=True)
         losses["loss"].backward()
         ctx.optimizer.step()
@@ -434,7 +447,8 @@ def _run_epoch(ctx: TrainContext, state: TrainState, epoch: int) -> dict[str, An
                                "train": {k: v / n_steps for k, v in sums.items()}}
     val: ValResult | None = None
     if ctx.schedule.validates(epoch, spec.epochs):
-        val = validate(ctx.model, ctx.val_loader, info, ctx.show, desc=f"val {epoch + 1}")
+        val = validate(ctx.model, ctx.val_loader, info, ctx.show, desc=f"val {epoch + 1}",
+                       precision=ctx.precision)
         summary["val"] = val.metrics
         value = val.metrics.get(BEST_METRIC, math.nan)
         best = state.best

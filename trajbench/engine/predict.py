@@ -6,7 +6,9 @@ trajectories (converted once by `trajbench.forecast.forecast_to_city`) with prov
 scoring (`trajbench.evaluation.scoring`) against ground truth read by the dataset adapter
 (`trajbench.evaluation.ground_truth`), and writes ``OUT/predictions.parquet`` and
 ``OUT/metrics.json`` atomically. A split without futures (a test split) gets a store and no
-metrics.
+metrics. ``precision`` (concrete: ``fp32`` / ``bf16``) is that of the forward passes
+(`trajbench.precision.autocast`); the outputs are converted to fp32 / fp64 before they are
+stored.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from trajbench.evaluation.results import EvalMetrics
 from trajbench.evaluation.scoring import score_store
 from trajbench.evaluation.store import PredictionStore, Provenance
 from trajbench.forecast import Predictor, forecast_to_city
+from trajbench.precision import autocast, upcast
 
 PROTOCOLS = {"av1": ("av1",), "av2": ("av2", "av2_multi")}
 
@@ -47,8 +50,10 @@ def predict_store(
     device: str | torch.device = "cpu",
     only: str = "all",
     progress: bool = True,
+    precision: str = "fp32",
 ) -> PredictionStore:
-    """Predictions of `model` for every scene of `dataset` (no augmentation), city frame."""
+    """Predictions of `model` for every scene of `dataset` (no augmentation), city frame, with
+    the forward passes in `precision`."""
     model.eval().to(device)
     parts = []
     loader = make_loader(dataset, batch_size)
@@ -56,7 +61,10 @@ def predict_store(
         for batch in tqdm(loader, desc=f"predict {provenance.predictor}", disable=not progress,
                           unit="batch"):
             batch = batch.to(device)
-            forecast = model(batch)
+            with autocast(precision, device):
+                forecast = model(batch)
+            if precision != "fp32":
+                forecast = upcast(forecast)
             city = forecast_to_city(forecast, batch).cpu().numpy()
             parts.append(PredictionStore.from_batch(
                 city, forecast.probs.detach().double().cpu().numpy(),
@@ -79,6 +87,7 @@ def evaluate_model(
     batch_size: int = 16,
     device: str | torch.device = "cpu",
     progress: bool = True,
+    precision: str = "fp32",
 ) -> EvalResult:
     """Predict `provenance.split` under `root` with `adapter`, write the store, score it.
 
@@ -92,7 +101,7 @@ def evaluate_model(
                              limit=limit, layout=getattr(model, "layout", None),
                              progress=progress)
     store = predict_store(model, SceneDataset(prepared.cache_dir), provenance, batch_size,
-                          device, progress=progress)
+                          device, progress=progress, precision=precision)
     store_path = store.write(out / "predictions.parquet")
     try:
         truth, failures = load_ground_truth(adapter, Path(root), provenance.split,

@@ -9,6 +9,10 @@ engine resolves and checks it (predictor config, data layout, fingerprints) when
 
 Field values are JSON-able (paths as `Path`, sequences as tuples) so that a request
 round-trips through argv exactly: ``from_argv(to_argv(r)) == r``.
+
+``precision`` (`trajbench.precision`: ``fp32``, the default; ``bf16``: bfloat16 autocast with
+fp32 weights; ``auto``: bf16 where the hardware has it) stays as asked in the request; the engine
+resolves ``auto`` on the machine that runs it, before the run id is computed.
 """
 
 from __future__ import annotations
@@ -16,6 +20,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from trajbench.precision import PRECISIONS
 
 #: mirror augmentation modes (None: no augmentation)
 MIRROR_MODES = ("fixed", "reference")
@@ -32,7 +38,8 @@ class TrainRequest:
     the feature-cache root (default: ``workdir/cache``). ``lr_milestones`` / ``lr_values`` replace
     the reference polyline schedule (None: the reference one). ``device``, ``threads``,
     ``workers``, ``keep_milestones``, ``force`` and ``progress`` are runtime choices: they never
-    change the run id.
+    change the run id. ``precision`` does (it changes the results): ``auto`` is resolved for
+    ``device`` first, and a bf16 run has another id than its fp32 twin (`RunSpec`).
     """
 
     predictor: str
@@ -48,6 +55,7 @@ class TrainRequest:
     lr_values: tuple[float, ...] | None = None
     mirror: str | None = "fixed"
     val_schedule: str = "auto"
+    precision: str = "fp32"
     limit_train: int | None = None
     limit_val: int | None = None
     workdir: Path | None = None
@@ -59,6 +67,11 @@ class TrainRequest:
     force: bool = False
     progress: bool = True
 
+    def __post_init__(self) -> None:
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"unknown precision {self.precision!r}; use one of "
+                             f"{', '.join(PRECISIONS)}")
+
 
 @dataclass(frozen=True)
 class EvalRequest:
@@ -68,6 +81,8 @@ class EvalRequest:
     ``predictor`` + ``dataset`` + ``root`` for a predictor that needs no training. ``root``
     given with ``run`` reads the same data from another folder. ``limit``: only the first N
     scenarios of the split (None with ``run`` on ``val``: the run's own val limit).
+    ``precision``: of the forward passes (``auto`` resolved for ``device``); the store's
+    provenance and ``metrics.json`` record the one that ran (and a run's training precision).
     """
 
     out: Path
@@ -83,10 +98,14 @@ class EvalRequest:
     cache: Path | None = None
     batch_size: int = 16
     device: str = "cpu"
+    precision: str = "fp32"
     threads: int | None = None
     progress: bool = True
 
     def __post_init__(self) -> None:
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"unknown precision {self.precision!r}; use one of "
+                             f"{', '.join(PRECISIONS)}")
         if self.run is None and not (self.predictor and self.dataset and self.root):
             raise ValueError("eval needs --run RUN_DIR, or --predictor, --dataset and --root")
 

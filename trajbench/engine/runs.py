@@ -7,6 +7,14 @@ data enter the hash through ``data`` (per split, the relative file names and siz
 `trajbench.engine.data.data_fingerprint`). Runtime choices (device, threads, workers, progress
 bars, cache location) are recorded in ``config.json`` under ``runtime`` but not hashed either.
 
+Precision (`trajbench.precision`) changes the results, so it is part of the run's identity, with
+one rule that keeps every fp32 run id what it was before precisions existed: ``precision`` is
+hashed only when it is not ``"fp32"`` (`hashed_fields` leaves it out for fp32, so an fp32 spec
+and a spec written without the field hash alike, and a ``bf16`` run gets an id of its own). A
+spec always holds a concrete precision (``fp32`` / ``bf16``): ``auto`` is resolved for the
+training device before the spec is made (`trajbench.engine.api.resolve_train`), so the run id
+says what actually ran.
+
 Run folder::
 
     RUN_DIR/config.json     {"run_id", "spec": RunSpec, "hash_excludes", "runtime"}
@@ -89,6 +97,8 @@ class RunSpec:
     limit_train: int | None = None
     limit_val: int | None = None
     world_size: int = 1
+    #: ``fp32`` or ``bf16`` (hashed only when not fp32, see the module docstring)
+    precision: str = "fp32"
     format: str = SPEC_FORMAT
 
     def to_dict(self) -> dict[str, Any]:
@@ -101,10 +111,13 @@ class RunSpec:
 
 
 def hashed_fields(spec: RunSpec) -> dict[str, Any]:
-    """The part of `spec` that determines the result (without root and path-valued options)."""
+    """The part of `spec` that determines the result (without root and path-valued options,
+    and without ``precision`` when it is fp32: fp32 run ids predate precisions)."""
     data = spec.to_dict()
     for key in HASH_EXCLUDES:
         data.pop(key, None)
+    if data.get("precision") == "fp32":
+        data.pop("precision")
     data["options"] = {k: v for k, v in data["options"].items() if k not in PATH_OPTIONS}
     return data
 
@@ -473,12 +486,14 @@ def make_spec(predictor: str, dataset: str, root: str | Path, *, seed: int,
               lr_milestones: list[float] | None = None, lr_values: list[float] | None = None,
               mirror: str | None = "fixed", mirror_prob: float = 0.3,
               val_schedule: str = "auto", limit_train: int | None = None,
-              limit_val: int | None = None, world_size: int = 1) -> RunSpec:
+              limit_val: int | None = None, world_size: int = 1,
+              precision: str = "fp32") -> RunSpec:
     """Resolve and check a run: predictor config, layouts, schedules and data fingerprints.
 
-    Raises ValueError for a predictor without trainable parameters, a predictor whose layout
-    differs from the data's, an unknown config key, or a batch not divisible by the world size.
-    Writes nothing.
+    `precision` must be concrete (``fp32`` / ``bf16``; `trajbench.precision.resolve` turns
+    ``auto`` into one). Raises ValueError for a predictor without trainable parameters, a
+    predictor whose layout differs from the data's, an unknown config key, a batch not divisible
+    by the world size, or an unresolved precision. Writes nothing.
     """
     from trajbench.engine.data import data_fingerprint
     from trajbench.engine.schedule import (
@@ -488,8 +503,12 @@ def make_spec(predictor: str, dataset: str, root: str | Path, *, seed: int,
         ValSchedule,
     )
     from trajbench.features.config import FeatureConfig
+    from trajbench.precision import CONCRETE
     from trajbench.registry import build_adapter
 
+    if precision not in CONCRETE:
+        raise ValueError(f"precision {precision!r} is not one of {', '.join(CONCRETE)}: resolve "
+                         "it (trajbench.precision.resolve) before it enters a run spec")
     entry = PREDICTORS.get(predictor)
     config = None
     if entry.config is not None:
@@ -535,4 +554,5 @@ def make_spec(predictor: str, dataset: str, root: str | Path, *, seed: int,
         epochs=int(epochs), batch_size=int(batch_size), lr=lr.to_dict(), mirror=mirror,
         mirror_prob=float(mirror_prob),
         val_schedule=ValSchedule.named(val_schedule, epochs).to_dict(),
-        limit_train=limit_train, limit_val=limit_val, world_size=int(world_size))
+        limit_train=limit_train, limit_val=limit_val, world_size=int(world_size),
+        precision=precision)

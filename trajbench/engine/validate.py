@@ -6,6 +6,8 @@ agent-local frame straight from the batch targets (``agents/future [B, A, T, 2]`
 ``agents/future_mask [B, A, T]``; distances do not depend on the frame). Values are kept per
 scenario (``meta["scenario_id"]``), gathered from all ranks, de-duplicated and reduced with the
 exact `MetricAccumulator`, so the result does not depend on the batch order or the sharding.
+The forward passes run in the run's precision (`trajbench.precision.autocast`), the metrics and
+the loss in fp32 / fp64 on the upcast outputs.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from tqdm.auto import tqdm
 from trajbench.engine.distributed import DistInfo, gather_objects
 from trajbench.forecast import Forecast, Predictor
 from trajbench.metrics import MetricAccumulator, displacement_metrics
+from trajbench.precision import autocast, upcast
 from trajbench.scene import TrackCategory
 
 #: the metric that chooses the best checkpoint (lower is better)
@@ -53,15 +56,19 @@ def focal_metrics(forecast: Forecast, batch: TensorDict) -> dict[str, torch.Tens
 
 @torch.no_grad()
 def validate(model: Predictor, loader, info: DistInfo, progress: bool = False,
-             desc: str = "val") -> ValResult:
-    """Run `model` (unwrapped, eval mode) over this rank's val batches; reduce over ranks."""
+             desc: str = "val", precision: str = "fp32") -> ValResult:
+    """Run `model` (unwrapped, eval mode) over this rank's val batches; reduce over ranks.
+    `precision`: of the forward passes (concrete: ``fp32`` / ``bf16``)."""
     was_training = model.training
     model.eval()
     scenarios: dict[str, dict[str, float]] = {}
     loss_sum, loss_n = 0.0, 0
     for batch in tqdm(loader, desc=desc, leave=False, disable=not progress):
         batch = batch.to(info.device) if info.device.type != "cpu" else batch
-        forecast = model(batch)
+        with autocast(precision, info.device):
+            forecast = model(batch)
+        if precision != "fp32":
+            forecast = upcast(forecast)  # metrics and loss in fp32 (`trajbench.precision`)
         values = {k: v.cpu().numpy() for k, v in focal_metrics(forecast, batch).items()}
         for i, meta in enumerate(batch["meta"]):
             scenarios[str(meta["scenario_id"])] = {k: float(v[i]) for k, v in values.items()}

@@ -7,7 +7,8 @@ seed (a `TrainRequest` and the `EvalRequest` of its run) and one per parameter-f
 data fingerprint, seed, recipe), for an evaluation-only job `trajbench.engine.api.evaluation_id`.
 Neither depends on where the data lies, so moving the data root finds the same finished jobs.
 The job folder is ``WORKDIR/runs/<predictor>-s<seed>-<id>``; its evaluation goes to
-``eval-<split>/`` inside it.
+``eval-<split>/`` inside it. Jobs get a concrete precision (``fp32`` / ``bf16``): training and
+evaluation run in it, and a bf16 job's id differs from its fp32 twin's (fp32 ids are unchanged).
 """
 
 from __future__ import annotations
@@ -116,27 +117,28 @@ def _has_parameters(predictor: str, overrides: dict[str, Any]) -> bool:
 
 
 def _training_job(row: Row, seed: int, source: DataSource, scale: Scale, split: str,
-                  workdir: Path, progress: bool) -> Job:
+                  workdir: Path, progress: bool, precision: str = "fp32") -> Job:
     from trajbench.engine.api import resolve_train
     from trajbench.engine.runs import run_hash
 
     cache = workdir / "cache"
+    lr_milestones, lr_values = scale.lr_schedule()
     request = TrainRequest(
         predictor=row.predictor, dataset=source.dataset, root=source.root, seed=seed,
         out=Path(), options=dict(source.options), overrides=dict(row.overrides),
-        epochs=scale.epochs, batch_size=scale.batch_size, lr_milestones=scale.lr_milestones,
-        lr_values=scale.lr_values, limit_train=source.limit_train, limit_val=source.limit_val,
-        cache=cache, progress=progress)
+        epochs=scale.epochs, batch_size=scale.batch_size, lr_milestones=lr_milestones,
+        lr_values=lr_values, limit_train=source.limit_train, limit_val=source.limit_val,
+        cache=cache, progress=progress, precision=precision)
     run_id = run_hash(resolve_train(request, world_size=1))
     run_dir = workdir / "runs" / f"{_slug(row.predictor)}-s{seed}-{run_id}"
     evaluation = EvalRequest(out=run_dir / f"eval-{split}", split=split, run=run_dir,
-                             cache=cache, progress=progress)
+                             cache=cache, progress=progress, precision=precision)
     return Job(run_id, row.predictor, resolved_config(row.predictor, row.overrides), seed,
                run_dir, evaluation, replace(request, out=run_dir))
 
 
 def _evaluation_job(row: Row, source: DataSource, split: str, workdir: Path,
-                    progress: bool) -> Job:
+                    progress: bool, precision: str = "fp32") -> Job:
     from trajbench.engine.api import evaluation_id, horizon_overrides
     from trajbench.engine.data import data_fingerprint
     from trajbench.features.config import FeatureConfig
@@ -148,31 +150,36 @@ def _evaluation_job(row: Row, source: DataSource, split: str, workdir: Path,
     config = resolved_config(row.predictor,
                              horizon_overrides(row.predictor, dict(row.overrides), layout))
     job_id = evaluation_id(row.predictor, config, FeatureConfig.for_dataset(layout).to_dict(),
-                           data_fingerprint(adapter, source.root, split, limit), 0, split)
+                           data_fingerprint(adapter, source.root, split, limit), 0, split,
+                           precision)
     run_dir = workdir / "runs" / f"{_slug(row.predictor)}-s0-{job_id}"
     evaluation = EvalRequest(
         out=run_dir / f"eval-{split}", split=split, predictor=row.predictor,
         dataset=source.dataset, root=source.root, options=dict(source.options),
-        overrides=dict(row.overrides), limit=limit, cache=workdir / "cache", progress=progress)
+        overrides=dict(row.overrides), limit=limit, cache=workdir / "cache", progress=progress,
+        precision=precision)
     return Job(job_id, row.predictor, resolved_config(row.predictor, row.overrides), 0, run_dir,
                evaluation)
 
 
 def plan(spec: TableSpec, source: DataSource, scale: Scale, workdir: Path,
-         seeds: int | None = None, progress: bool = True) -> list[Job]:
+         seeds: int | None = None, progress: bool = True, precision: str = "fp32") -> list[Job]:
     """The jobs of `spec`: learned rows once per seed, parameter-free rows once (seed 0).
 
     Rows whose overrides resolve to the same config (an ensemble row and its single-model row)
-    share jobs."""
+    share jobs. `precision` is concrete (``fp32`` / ``bf16``: `trajbench.precision.resolve`)."""
+    if precision not in ("fp32", "bf16"):
+        raise ValueError(f"plan needs a concrete precision (fp32 or bf16), not {precision!r}")
     n_seeds = seeds or spec.seeds
     workdir = Path(workdir)
     jobs: dict[str, Job] = {}
     for row in spec.rows:
         if _has_parameters(row.predictor, row.overrides):
             for seed in range(n_seeds):
-                job = _training_job(row, seed, source, scale, spec.split, workdir, progress)
+                job = _training_job(row, seed, source, scale, spec.split, workdir, progress,
+                                    precision)
                 jobs.setdefault(job.id, job)
         else:
-            job = _evaluation_job(row, source, spec.split, workdir, progress)
+            job = _evaluation_job(row, source, spec.split, workdir, progress, precision)
             jobs.setdefault(job.id, job)
     return list(jobs.values())

@@ -49,14 +49,27 @@ class ReproduceSetup:
     #: where tables are written (None: ``workdir/results``; never into the installed package)
     results: Path | None = None
     progress: bool = True
+    #: of every run and evaluation: ``fp32`` (default), ``bf16`` or ``auto`` (`run_precision`)
+    precision: str = "fp32"
 
     @property
     def results_dir(self) -> Path:
         return Path(self.results) if self.results is not None else Path(self.workdir) / "results"
 
+    @property
+    def run_precision(self) -> str:
+        """The concrete precision of the jobs: ``auto`` resolved on this machine (for the
+        training device, CUDA when available), where the table is planned; a cluster whose
+        nodes differ from this machine should be given ``fp32`` or ``bf16`` explicitly."""
+        from trajbench.precision import resolve
+
+        return resolve(self.precision, "auto")
+
     def stem(self, table: str) -> str:
-        """The results file name (without suffix) of `table`."""
-        return f"{table}-{self.dataset}-{self.scale.name}"
+        """The results file name (without suffix) of `table` (``-bf16`` added for bf16)."""
+        precision = self.run_precision
+        suffix = "" if precision == "fp32" else f"-{precision}"
+        return f"{table}-{self.dataset}-{self.scale.name}{suffix}"
 
 
 #: ``finish(ctx, result)``: adds sections to a result before it is written
@@ -96,7 +109,8 @@ def data_source(setup: ReproduceSetup) -> DataSource:
 def table_jobs(spec: TableSpec, setup: ReproduceSetup) -> tuple[DataSource, list[Job]]:
     """The table's data source and every one of its jobs (finished or not)."""
     source = data_source(setup)
-    return source, plan(spec, source, setup.scale, setup.workdir, setup.seeds, setup.progress)
+    return source, plan(spec, source, setup.scale, setup.workdir, setup.seeds, setup.progress,
+                        precision=setup.run_precision)
 
 
 def pending_requests(spec: TableSpec, setup: ReproduceSetup) -> list[TrainRequest | EvalRequest]:
@@ -204,6 +218,13 @@ def _learning(done: list[Job], metric: str = "min_fde_k6") -> tuple[float, float
     return (float(np.mean([p[0] for p in pairs])), float(np.mean([p[1] for p in pairs])))
 
 
+def _precision_note(precision: str) -> str:
+    """The header's precision line."""
+    if precision == "fp32":
+        return "fp32"
+    return f"{precision} (autocast, fp32 weights and optimiser state; not bit-comparable with fp32)"
+
+
 def _header(ctx: AggregateContext, setup: ReproduceSetup) -> dict[str, Any]:
     scale, source = setup.scale, ctx.source
     seeds = setup.seeds or ctx.spec.seeds
@@ -217,11 +238,14 @@ def _header(ctx: AggregateContext, setup: ReproduceSetup) -> dict[str, Any]:
         "scale": scale.name,
         "data_note": data_note,
         "epochs": scale.epochs,
+        "lr_schedule": scale.describe_lr(),
         "batch_size": scale.batch_size,
         "seeds": seeds,
+        "precision": _precision_note(setup.run_precision),
         "runs": len(ctx.jobs),
         "hardware": hardware(),
         "git_revision": git_revision(Path(__file__).parent),
         "date": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+        "scale_note": scale.note or None,
         "comparable_with_paper": scale.comparable_with_paper and source.dataset == "av1",
     }

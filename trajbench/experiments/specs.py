@@ -38,7 +38,10 @@ class Scale:
     dataset; ``limit_train`` / ``limit_val`` cap real datasets (None: the whole split);
     ``synthetic_options`` are adapter options for the synthetic data (a smaller map radius gives
     fewer lane segments and faster smoke runs). ``lr_milestones`` / ``lr_values`` replace the
-    polyline schedule's epochs and values (None: the reference ones).
+    polyline schedule's epochs and values; without them, ``compressed_reference`` gives the
+    reference schedule's shape (warm-up 5e-5 → 5e-4, decay to 3e-4, then 1e-4) with its
+    milestones scaled by ``epochs / 50``, and otherwise the reference schedule itself is used.
+    ``note`` says what a run of this scale can and cannot show (written into results files).
     """
 
     name: str
@@ -51,23 +54,56 @@ class Scale:
     synthetic_options: dict[str, Any] = field(default_factory=dict)
     lr_milestones: tuple[float, ...] | None = None
     lr_values: tuple[float, ...] | None = None
+    compressed_reference: bool = False
     comparable_with_paper: bool = False
+    note: str = ""
 
     def with_(self, **overrides: Any) -> Scale:
         return replace(self, **{k: v for k, v in overrides.items() if v is not None})
 
+    def lr_schedule(self) -> tuple[tuple[float, ...] | None, tuple[float, ...] | None]:
+        """``(milestones, values)`` of this scale's polyline LR (None, None: the reference)."""
+        from trajbench.engine.schedule import REFERENCE_MILESTONES, REFERENCE_VALUES
+
+        if self.lr_milestones is not None or not self.compressed_reference:
+            return self.lr_milestones, self.lr_values
+        factor = self.epochs / REFERENCE_EPOCHS
+        return tuple(m * factor for m in REFERENCE_MILESTONES), tuple(REFERENCE_VALUES)
+
+    def describe_lr(self) -> str:
+        """The schedule in words, for results headers."""
+        from trajbench.engine.schedule import REFERENCE_MILESTONES, REFERENCE_VALUES
+
+        milestones, values = self.lr_schedule()
+        if milestones is None or values is None:
+            milestones, values = REFERENCE_MILESTONES, REFERENCE_VALUES
+        points = ", ".join(f"{v:g} at epoch {m:g}" for m, v in zip(milestones, values,
+                                                                   strict=True))
+        return f"polyline per epoch (epochs from 0): {points}, last value held"
+
+
+#: epochs of the reference recipe (its milestones are in these epochs)
+REFERENCE_EPOCHS = 50
+
+SMOKE_NOTE = ("Smoke size (16 optimiser steps an epoch, about 96 a row) shows that every row "
+              "runs the protocol and learns (val minFDE6 first → last epoch); it cannot rank "
+              "the rows or beat the constant-velocity floor, which took DGFNet about 400 steps "
+              "with the reference warm-up on 2,048 synthetic scenes: use the `small` scale to "
+              "compare rows.")
 
 SCALES = {
-    # smoke: minutes on 2 CPU cores; a short constant-then-decaying LR instead of the 50-epoch
-    # polyline (whose warm-up alone is 5 epochs)
+    # smoke: minutes on 2 CPU cores; a short constant-then-decaying LR (the committed smoke table
+    # was made with it; the reference warm-up shape, `compressed_reference`, is the next step
+    # once that table is re-run)
     "smoke": Scale(
         "smoke", epochs=6, synthetic_train=256, synthetic_val=64, limit_train=256, limit_val=64,
         synthetic_options={"map_radius": 20.0}, lr_milestones=(0, 3, 5),
-        lr_values=(1e-3, 1e-3, 3e-4),
+        lr_values=(1e-3, 1e-3, 3e-4), note=SMOKE_NOTE,
     ),
     "small": Scale(
         "small", epochs=12, synthetic_train=2048, synthetic_val=512, limit_train=20000,
-        limit_val=4000,
+        limit_val=4000, compressed_reference=True,
+        note="Small size ranks the rows on synthetic data; it is not the paper's protocol.",
     ),
     "paper": Scale("paper", epochs=50, synthetic_train=20000, synthetic_val=4000,
                    comparable_with_paper=True),

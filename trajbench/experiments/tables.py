@@ -155,7 +155,8 @@ def to_markdown(result: TableResult) -> str:
             "of the full 50-epoch protocol. Use it to check that the pipeline runs and learns.",
             "",
         ]
-    lines += [f"- **{k}**: {v}" for k, v in h.items() if k not in ("comparable_with_paper",)]
+    lines += [f"- **{k}**: {v}" for k, v in h.items()
+              if k != "comparable_with_paper" and v is not None]
     floor = floor_summary(result)
     if floor:
         lines += ["", floor]

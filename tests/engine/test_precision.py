@@ -1,0 +1,167 @@
+"""Precisions (`trajbench.precision`): hardware detection, ``auto``, the slow-bf16 warning, run
+ids (fp32 ids unchanged, bf16 ids their own) and a 1-epoch bf16 train + eval end to end."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from conftest import train_args
+
+from trajbench import precision as P
+from trajbench.cli import main
+from trajbench.engine import evaluate
+from trajbench.engine.api import evaluation_id, resolve_train
+from trajbench.engine.requests import EvalRequest, TrainRequest
+from trajbench.engine.runs import RunSpec, hashed_fields, read_config, run_hash, spec_diff
+from trajbench.io import stable_digest
+
+SAPPHIRE_RAPIDS = ("model name\t: Intel(R) Xeon(R) Platinum 8480+\n"
+                   "flags\t\t: fpu sse2 avx2 avx512f avx512_bf16 amx_bf16 amx_tile\n")
+EPYC_ZEN2 = ("model name\t: AMD EPYC 7B12 64-Core Processor\n"
+             "flags\t\t: fpu sse2 avx2 fma\n")
+#: a spec built by hand (no data needed); its fp32 id was computed with the trajbench before
+#: precisions existed (``git show 81a883d:trajbench/engine/runs.py``)
+SPEC = dict(predictor="dgfnet", predictor_config={"d_embed": 16, "tau": 5.0}, dataset="av1",
+            root="/data/av1", options={"map_dir": "/maps", "map_radius": 30}, layout="av1",
+            feature_config={"layout": "av1"}, data={"train": "abc", "val": "def"}, seed=0,
+            epochs=1, batch_size=2, lr={"milestones": [0.0], "values": [1e-3]})
+FP32_ID_BEFORE_PRECISIONS = "bd04a5ec9bdb2d33"
+
+
+@pytest.fixture
+def no_bf16_cpu(monkeypatch):
+    """This process sees an AVX2-only CPU (and no warning printed yet)."""
+    monkeypatch.setattr(P, "cpu_info", lambda: P.parse_cpuinfo(EPYC_ZEN2, "AVX2"))
+    monkeypatch.setattr(P, "_warned", set())
+
+
+@pytest.fixture
+def bf16_cpu(monkeypatch):
+    monkeypatch.setattr(P, "cpu_info", lambda: P.parse_cpuinfo(SAPPHIRE_RAPIDS, "AVX512"))
+
+
+def test_cpu_detection_needs_a_bf16_flag_and_avx512_kernels():
+    spr = P.parse_cpuinfo(SAPPHIRE_RAPIDS, "AVX512")
+    assert spr.model == "Intel(R) Xeon(R) Platinum 8480+" and spr.bf16
+    assert {"avx512_bf16", "amx_bf16", "amx_tile"} <= set(spr.flags)
+    assert not P.parse_cpuinfo(EPYC_ZEN2, "AVX2").bf16
+    assert not P.parse_cpuinfo(SAPPHIRE_RAPIDS, "AVX2").bf16  # torch's kernels capped at AVX2
+    assert not P.parse_cpuinfo("", "AVX512").bf16  # no /proc/cpuinfo: no claim
+    here = P.cpu_info()
+    assert here.capability == torch.backends.cpu.get_cpu_capability()
+    assert json.loads(json.dumps(here.to_dict()))["bf16"] == here.bf16
+
+
+def test_auto_resolves_to_what_the_hardware_has(bf16_cpu, monkeypatch):
+    assert P.resolve("auto", "cpu") == "bf16"
+    assert P.resolve("fp32", "cpu") == "fp32" and P.resolve("bf16", "cpu") == "bf16"
+    monkeypatch.setattr(P, "cpu_info", lambda: P.parse_cpuinfo(EPYC_ZEN2, "AVX2"))
+    assert P.resolve("auto", "cpu") == "fp32"
+    with pytest.raises(ValueError, match="unknown precision 'fp16'"):
+        P.resolve("fp16", "cpu")
+
+
+def test_auto_on_this_machine_follows_its_cpu():
+    if torch.cuda.is_available():
+        pytest.skip("auto resolves for CUDA here")
+    assert P.resolve("auto", "auto") == ("bf16" if P.cpu_info().bf16 else "fp32")
+
+
+def test_bf16_without_bf16_hardware_warns_once_and_runs(no_bf16_cpu, capsys):
+    assert P.resolve("bf16", "cpu") == "bf16"
+    assert P.resolve("bf16", "cpu") == "bf16"
+    assert P.resolve("auto", "cpu") == "fp32"
+    err = capsys.readouterr().err
+    lines = err.splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("warning: --precision bf16 on hardware without bf16")
+    assert "AMD EPYC 7B12" in lines[0] and "12x slower" in lines[0]
+
+
+def test_fp32_keeps_the_run_id_and_bf16_gets_its_own():
+    fp32 = RunSpec(**SPEC)
+    assert fp32.precision == "fp32" and "precision" not in hashed_fields(fp32)
+    assert run_hash(fp32) == FP32_ID_BEFORE_PRECISIONS
+    written_before = {k: v for k, v in fp32.to_dict().items() if k != "precision"}
+    assert run_hash(RunSpec.from_dict(written_before)) == FP32_ID_BEFORE_PRECISIONS
+    bf16 = RunSpec(**SPEC, precision="bf16")
+    assert hashed_fields(bf16)["precision"] == "bf16"
+    assert run_hash(bf16) != run_hash(fp32)
+    assert spec_diff(fp32, bf16) == ["precision"]
+    assert evaluation_id("cv", {}, {}, "d", 0, "val") == stable_digest(
+        {"predictor": "cv", "config": {}, "feature_config": {}, "data": "d", "seed": 0,
+         "split": "val"})
+    assert evaluation_id("cv", {}, {}, "d", 0, "val", "bf16") != \
+        evaluation_id("cv", {}, {}, "d", 0, "val")
+
+
+def _request(root: Path, precision: str, out: Path) -> TrainRequest:
+    return TrainRequest(predictor="dgfnet", dataset="av1", root=root, seed=0, out=out,
+                        options={"map_dir": str(root / "map_files"), "map_radius": 30},
+                        overrides={"d_embed": 16, "d_actor": 16, "d_lane": 16, "d_rpe": 16,
+                                   "d_decoder_first": 16, "d_decoder_final": 32},
+                        epochs=1, batch_size=2, precision=precision, device="cpu")
+
+
+def test_auto_is_resolved_before_the_run_id(synthetic_av1_root, tmp_path, bf16_cpu,
+                                            monkeypatch):
+    ids = {p: run_hash(resolve_train(_request(synthetic_av1_root, p, tmp_path), 1))
+           for p in ("fp32", "bf16", "auto")}
+    assert ids["auto"] == ids["bf16"] != ids["fp32"]
+    monkeypatch.setattr(P, "cpu_info", lambda: P.parse_cpuinfo(EPYC_ZEN2, "AVX2"))
+    auto = resolve_train(_request(synthetic_av1_root, "auto", tmp_path), 1)
+    assert auto.precision == "fp32" and run_hash(auto) == ids["fp32"]
+
+
+def test_one_bf16_epoch_trains_and_evaluates(synthetic_av1_root, tmp_path):
+    run = tmp_path / "bf16"
+    args = train_args(synthetic_av1_root, tmp_path, "bf16", epochs=1)
+    assert main([*args, "--precision", "bf16"]) == 0
+    config = read_config(run)
+    assert config is not None and config["spec"]["precision"] == "bf16"
+    metrics = json.loads((run / "metrics.json").read_text())
+    assert metrics["precision"] == "bf16" and metrics["best_epoch"] == 0
+    assert all(v == v for v in metrics["best"].values())  # finite (no NaN) validation metrics
+    fp32_spec = RunSpec.from_dict({**config["spec"], "precision": "fp32"})
+    assert config["run_id"] == run_hash(RunSpec.from_dict(config["spec"])) != run_hash(fp32_spec)
+
+    result = evaluate(EvalRequest(out=tmp_path / "eval", run=run, precision="bf16",
+                                  progress=False))
+    assert result.metrics is not None
+    provenance = result.metrics.provenance
+    assert provenance["extra"]["precision"] == "bf16"
+    assert provenance["extra"]["train_precision"] == "bf16"
+    written = json.loads((tmp_path / "eval" / "metrics.json").read_text())
+    assert written["provenance"]["extra"]["precision"] == "bf16"
+    fp32 = evaluate(EvalRequest(out=tmp_path / "eval32", run=run, progress=False))
+    assert fp32.metrics is not None
+    assert fp32.metrics.provenance["extra"]["precision"] == "fp32"
+
+
+def test_a_table_planned_in_bf16_gets_its_own_jobs_and_results_file(synthetic_av1_root,
+                                                                     tmp_path, bf16_cpu):
+    from trajbench.experiments.jobs import DataSource, plan
+    from trajbench.experiments.reproduce import ReproduceSetup, _precision_note
+    from trajbench.experiments.specs import SCALES, load_table
+
+    source = DataSource("synthetic", synthetic_av1_root, {"map_radius": 30.0})
+    spec, scale = load_table("ablation"), SCALES["smoke"]
+    fp32 = plan(spec, source, scale, tmp_path)
+    assert [j.id for j in plan(spec, source, scale, tmp_path, precision="fp32")] == \
+        [j.id for j in fp32]
+    bf16 = plan(spec, source, scale, tmp_path, precision="bf16")
+    assert not {j.id for j in bf16} & {j.id for j in fp32}
+    for job in bf16:
+        assert job.evaluation.precision == "bf16"
+        assert job.training is None or job.training.precision == "bf16"
+        if job.training is not None:  # the folder name holds the id of what runs
+            assert job.id == run_hash(resolve_train(job.training, 1))
+    with pytest.raises(ValueError, match="concrete precision"):
+        plan(spec, source, scale, tmp_path, precision="auto")
+    assert ReproduceSetup().stem("ablation") == "ablation-synthetic-smoke"
+    assert ReproduceSetup(precision="bf16").stem("ablation") == "ablation-synthetic-smoke-bf16"
+    assert ReproduceSetup(precision="auto").run_precision == "bf16"  # this (patched) CPU has it
+    assert _precision_note("fp32") == "fp32" and _precision_note("bf16").startswith("bf16 (")
