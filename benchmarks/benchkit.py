@@ -14,7 +14,6 @@ batch 1 is the scene closest in size to 15x123.
 from __future__ import annotations
 
 import functools
-import platform
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,27 +31,12 @@ for folder in (HERE, HERE.parent / "tests" / "support"):
 from dgfnet_speed import SIZE_B1, SIZES_B16  # noqa: E402
 from dgfnet_synthetic import random_batch  # noqa: E402
 
+from trajbench.precision import cpu_info  # noqa: E402
+
 FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_bf16")
 BF16_FLAGS = ("avx512_bf16", "amx_bf16")
 PIPELINE_SCENES = 16
 PIPELINE_SEED = 0
-
-
-def _cpuinfo() -> tuple[str, set[str]]:
-    """(model name, flags) of the first CPU in /proc/cpuinfo; ("", empty) where there is none."""
-    model, flags = "", set()
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return model, flags
-    for line in text.splitlines():
-        key, _, value = line.partition(":")
-        key = key.strip()
-        if key == "model name" and not model:
-            model = value.strip()
-        elif key in ("flags", "Features") and not flags:
-            flags = set(value.split())
-    return model, flags
 
 
 @dataclass(frozen=True)
@@ -83,20 +67,20 @@ class Hardware:
 
 @functools.cache
 def hardware() -> Hardware:
-    model, flags = _cpuinfo()
-    capability = torch.backends.cpu.get_cpu_capability()
-    present = {f: f in flags for f in FLAGS}
+    """The machine as `trajbench.precision.cpu_info` reads it, with why bf16 is (not) timed."""
+    cpu = cpu_info()
+    capability = cpu.capability
+    present = {f: f in cpu.flags for f in FLAGS}
     bf16_flags = [f for f in BF16_FLAGS if present[f]]
-    if not flags:
+    if not cpu.flags:
         bf16, reason = False, "no /proc/cpuinfo flags: cannot tell whether the CPU has bf16"
     elif not bf16_flags:
         bf16, reason = False, "CPU has neither avx512_bf16 nor amx_bf16 (bf16 would be emulated)"
-    elif not capability.startswith("AVX512"):
+    elif not cpu.bf16:
         bf16, reason = False, f"torch CPU capability {capability}: no AVX-512 kernels for bf16"
     else:
         bf16, reason = True, f"{', '.join(bf16_flags)}, torch capability {capability}"
-    return Hardware(model or platform.processor() or platform.machine(), capability, present,
-                    bf16, reason)
+    return Hardware(cpu.model, capability, present, bf16, reason)
 
 
 @dataclass(frozen=True)
