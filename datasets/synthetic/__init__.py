@@ -42,14 +42,17 @@ beside the road. A 3 s warm-up precedes the window. Objects whose footprints wou
 are removed greedily.
 
 Observation (`scenes`). The focal track is a vehicle inside the map during the whole window,
-picked in one of three modes: "branch" (tried in 45 % of junction scenes, about 20 % of all
-scenes end up so: still approaching the junction at the last observed step, far enough not to
-have slowed for a turn yet, with several branches ahead, so that its future is genuinely
-multi-modal), "cruise" (30 % of junction and 60 % of road scenes: moving with no
-junction during the window; the easy cases) or "free" (any moving vehicle). Difficulty thus
-ranges from near-constant-velocity cruising to stop-and-go and turns: the constant-velocity
-extrapolation of the focal agent's last 0.5 s misses its final position by < 2 m in about 20 %
-of AV2 scenes, by 7 m in the median one and by > 20 m in about 15 %. The ego "AV" is a nearby
+mined the way AV1 mined its sequences, for what it does (`scenes.maneuvers`, on the whole
+window): a mode is drawn by weight among those some vehicle of the scene does: "turn" (70 %:
+heading changes by more than 34 degrees in the future), "branch" (approaching a junction with
+several branches, its branch drawn independently of its history), "speed" (stops, starts,
+brakes or accelerates by 3 m/s), "lane_change", "dense" (5 other road users within 25 m) or
+"cruise"; scenes whose best manoeuvre is a lane change or a speed change are kept with
+probability 0.3 / 0.2, scenes with none 0.05 (the rest are redrawn). So constant velocity is
+far from optimal: its minFDE6 on 256 synthetic AV1 val scenes (seed 0) is 4.06 m against
+5.49 m on the 120 real AV1 samples (`trajbench eval --predictor constant_velocity`), and the
+map matters. About 45 % of AV1 focal agents turn, 20 % change speed, 10 % change lanes.
+The ego "AV" is a nearby
 fully present vehicle. Other tracks are kept where they are in the map and within 60-110 m of
 the ego (one contiguous run; 15 % shortened further, like occlusions), so some appear late or
 vanish early.

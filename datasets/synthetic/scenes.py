@@ -66,7 +66,7 @@ class SynthScene:
     ``times [T]`` (s from the first step); ``positions [N, T, 2]``, ``headings [N, T]``,
     ``velocities [N, T, 2]`` (0 where not valid); ``valid [N, T]``; ``object_types [N]``;
     ``categories [N]`` AV2 track categories; ``numbers [N]`` numeric track ids (-1 for the ego);
-    ``focal`` / ``av`` indices; ``focal_mode`` "branch", "cruise" or "free" (see `_pick_focal`).
+    ``focal`` / ``av`` indices; ``focal_mode`` one of `FOCAL_MODES` or "free" (see `_pick_focal`).
     """
 
     network: RoadNetwork
@@ -224,41 +224,104 @@ def _speeds(c: Candidates, window: np.ndarray) -> np.ndarray:
     )
 
 
+#: how often each focal manoeuvre is asked for, the way AV1 mined its sequences for what the focal
+#: agent does (turns at junctions, lane changes, stops and starts, dense traffic) rather than
+#: taking any vehicle; a mode with no candidate in a scene drops out and the others are
+#: renormalised. "branch" is the multi-modal junction approach (see `maneuvers`).
+FOCAL_MODES = {
+    "turn": 0.70,
+    "branch": 0.12,
+    "speed": 0.07,
+    "lane_change": 0.06,
+    "dense": 0.03,
+    "cruise": 0.02,
+}
+TURN_RAD = 0.6  # heading change over the future that counts as a turn (about 34 degrees)
+LANE_CHANGE_M = 2.0  # lateral offset from the last observed heading line, without a turn
+SPEED_CHANGE = 3.0  # m/s between the last observed step and the end (brake / accelerate)
+DENSE_RADIUS, DENSE_COUNT = 25.0, 5  # other road users within this radius at the last step
+#: chance that a scene is kept, by the most sought-after manoeuvre that some vehicle in it does
+#: ("other": none of these); the rest are redrawn, as a miner passes over them
+KEEP_SCENE = {"turn": 1.0, "branch": 1.0, "lane_change": 0.3, "speed": 0.2, "other": 0.05}
+
+
+def maneuvers(c: Candidates, net: RoadNetwork, spec: SceneSpec) -> dict[str, np.ndarray]:
+    """Bool ``[M]`` per focal mode: which fully present road vehicles do that manoeuvre.
+
+    Computed on the clean trajectories (city frame) of the whole window, as AV1's mining used
+    the whole sequence: "turn" (heading changes by more than `TURN_RAD` over the future),
+    "lane_change" (no turn, but the future leaves the last observed heading line by more than
+    `LANE_CHANGE_M`), "speed" (stops, starts, or brakes / accelerates by `SPEED_CHANGE`),
+    "dense" (at least `DENSE_COUNT` other road users within `DENSE_RADIUS` at the last observed
+    step), "branch" (before a junction with several branches at the last observed step, far
+    enough not to have slowed for a turn yet, entering it in the future) and "cruise" (moving,
+    no junction in the window: the easy case, kept rare).
+    """
+    types = np.array(c.types)
+    road = np.array([k == "road" for k in c.kinds])
+    vehicle = c.present.all(axis=1) & road & (types == "vehicle")
+    t_obs = spec.obs_steps - 1
+    step = np.hypot(*np.diff(c.positions, axis=1).transpose(2, 0, 1)) / spec.dt  # [M, T-1]
+    v_obs = step[:, t_obs - 1] if step.size else np.zeros(len(types))
+    future_v = step[:, t_obs:]
+    turn_angle = np.abs(np.angle(np.exp(1j * (c.tangent[:, -1] - c.tangent[:, t_obs]))))
+    h = c.tangent[:, t_obs]
+    rel = c.positions[:, t_obs:] - c.positions[:, t_obs : t_obs + 1]  # [M, F, 2]
+    lateral = np.abs(np.cos(h)[:, None] * rel[..., 1] - np.sin(h)[:, None] * rel[..., 0])
+    lane_change = (turn_angle < 0.25) & (lateral.max(axis=1) > LANE_CHANGE_M)
+    stops = (v_obs > 2.0) & (future_v.min(axis=1) < 0.5)
+    starts = (v_obs < 1.0) & (future_v[:, -1] > 3.0)
+    speed = stops | starts | (np.abs(future_v[:, -1] - v_obs) > SPEED_CHANGE)
+    others = road & c.present[:, t_obs]
+    gap = np.hypot(*(c.positions[:, None, t_obs] - c.positions[None, :, t_obs]).transpose(2, 0, 1))
+    dense = ((gap < DENSE_RADIUS) & others[None, :]).sum(axis=1) - 1 >= DENSE_COUNT
+    s = np.nan_to_num(c.s, nan=-np.inf)
+    # far enough from the junction that slowing down for a turn has not begun in the history
+    ahead = c.junction_s > s[:, t_obs] + 1.0 + 2.0 * v_obs
+    junction = net.kind in ("crossroads", "tjunction")
+    branch = (c.options >= 2) & ahead & (s[:, -1] > c.junction_s + 3.0) & junction
+    no_junction = np.isinf(c.junction_s) | (s[:, 0] > c.junction_s + 40.0)
+    return {
+        "turn": vehicle & (turn_angle > TURN_RAD) & (v_obs > 4.0),
+        "branch": vehicle & branch,
+        "speed": vehicle & speed,
+        "lane_change": vehicle & lane_change & (v_obs > 3.0),
+        "dense": vehicle & dense & (v_obs > 1.0),
+        "cruise": vehicle & (v_obs > 3.0) & no_junction,
+    }
+
+
 def _pick_focal(
     rng: np.random.Generator, c: Candidates, net: RoadNetwork, spec: SceneSpec
 ) -> tuple[int | None, str]:
-    """Focal index and mode: "branch" (junction ahead after the observed window, several
-    branches), "cruise" (moving with no junction in the window) or "free" (any vehicle)."""
+    """Focal index and mode: a manoeuvre of `FOCAL_MODES` drawn by its weight among those some
+    vehicle of the scene does (`maneuvers`), a moving non-vehicle road user in 5 % of scenes, and
+    "free" (any vehicle, moving first) when no vehicle does any of them. A scene is kept with the
+    probability `KEEP_SCENE` gives its most sought-after manoeuvre (else None: the caller
+    draws another)."""
     types = np.array(c.types)
     road = np.array([k == "road" for k in c.kinds])
     full = c.present.all(axis=1) & road
     vehicle = full & (types == "vehicle")
     moving = _speeds(c, np.arange(spec.num_steps) * spec.dt) > 1.0
-    t_obs = spec.obs_steps - 1
-    v_obs = np.hypot(*(c.positions[:, t_obs] - c.positions[:, t_obs - 1]).T) / spec.dt
-    s = np.nan_to_num(c.s, nan=-np.inf)
-    # far enough from the junction that slowing down for a turn has not begun in the history
-    ahead = c.junction_s > s[:, t_obs] + 1.0 + 2.0 * v_obs
-    branching = vehicle & (c.options >= 2) & ahead & (s[:, -1] > c.junction_s + 3.0)
-    cruising = vehicle & (v_obs > 3.0) & (np.isinf(c.junction_s) | (s[:, 0] > c.junction_s + 40.0))
-    junction = net.kind in ("crossroads", "tjunction")
-    u = rng.random()
-    pools: list[tuple[np.ndarray, str]] = []
-    if junction and u < 0.45:
-        pools.append((branching, "branch"))
-    elif u < (0.75 if junction else 0.6):
-        pools.append((cruising, "cruise"))
     if rng.random() < 0.05:
-        pools.append((full & moving & (types != "vehicle"), "free"))
-    pools += [
-        (vehicle & moving & (v_obs > 1.0), "free"),
-        (vehicle & moving, "free"),
-        (vehicle, "free"),
-    ]
-    for pool, mode in pools:
+        pool = np.flatnonzero(full & moving & (types != "vehicle"))
+        if len(pool):
+            return int(pool[int(rng.integers(len(pool)))]), "free"
+    pools = maneuvers(c, net, spec)
+    names = [m for m in FOCAL_MODES if pools[m].any()]
+    keep = max([KEEP_SCENE[m] for m in names if m in KEEP_SCENE] or [KEEP_SCENE["other"]])
+    if rng.random() >= keep:
+        return None, "passed over"
+    if names:
+        weights = np.array([FOCAL_MODES[m] for m in names])
+        mode = names[int(rng.choice(len(names), p=weights / weights.sum()))]
+        idx = np.flatnonzero(pools[mode])
+        return int(idx[int(rng.integers(len(idx)))]), mode
+    for pool in (vehicle & moving, vehicle):
         idx = np.flatnonzero(pool)
         if len(idx):
-            return int(idx[int(rng.integers(len(idx)))]), mode
+            return int(idx[int(rng.integers(len(idx)))]), "free"
     return None, "none"
 
 

@@ -74,7 +74,10 @@ def test_the_requests_of_a_job(data_root, tmp_path):
     assert isinstance(train, TrainRequest)
     assert (train.predictor, train.dataset, train.root) == ("dgfnet", "synthetic", data_root)
     assert train.overrides == {"tau": 7.0} and train.options == {"map_radius": 30.0}
-    assert train.epochs == 6 and train.lr_milestones == (0, 3, 5) and not train.progress
+    assert train.epochs == 6 and not train.progress
+    # the reference warm-up shape compressed to 6 epochs
+    assert train.lr_milestones == pytest.approx((0, 0.6, 4.2, 4.8))
+    assert train.lr_values == (5e-5, 5e-4, 3e-4, 1e-4)
     assert train.cache == tmp_path / "cache"
     assert job.evaluation == EvalRequest(out=job.run_dir / "eval-val", split="val",
                                          run=job.run_dir, cache=tmp_path / "cache",

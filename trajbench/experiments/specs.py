@@ -85,25 +85,29 @@ class Scale:
 #: epochs of the reference recipe (its milestones are in these epochs)
 REFERENCE_EPOCHS = 50
 
-SMOKE_NOTE = ("Smoke size (16 optimiser steps an epoch, about 96 a row) shows that every row "
-              "runs the protocol and learns (val minFDE6 first → last epoch); it cannot rank "
-              "the rows or beat the constant-velocity floor, which took DGFNet about 400 steps "
-              "with the reference warm-up on 2,048 synthetic scenes: use the `small` scale to "
-              "compare rows.")
+SMOKE_NOTE = ("Smoke size (16 optimiser steps an epoch, about 96 a row, with the reference "
+              "warm-up compressed to 6 epochs) shows that every row runs the protocol and learns "
+              "(val minFDE6 first → last epoch); it cannot rank the rows or beat the "
+              "constant-velocity floor, which takes DGFNet several hundred steps: use the `small` "
+              "scale to compare rows.")
+
+SMALL_NOTE = ("Small size (2,048 train scenes, 128 optimiser steps an epoch, 640 a row, map radius "
+              "20 m) ranks the rows on synthetic data from one seed; it is not the paper's "
+              "protocol, and a ranking from one seed can change with the seed or the CPU kind.")
 
 SCALES = {
-    # smoke: minutes on 2 CPU cores; a short constant-then-decaying LR (the committed smoke table
-    # was made with it; the reference warm-up shape, `compressed_reference`, is the next step
-    # once that table is re-run)
+    # smoke: minutes on 2 CPU cores; the reference shape (warm-up 5e-5 → 5e-4, decay) compressed
+    # to 6 epochs
     "smoke": Scale(
         "smoke", epochs=6, synthetic_train=256, synthetic_val=64, limit_train=256, limit_val=64,
-        synthetic_options={"map_radius": 20.0}, lr_milestones=(0, 3, 5),
-        lr_values=(1e-3, 1e-3, 3e-4), note=SMOKE_NOTE,
+        synthetic_options={"map_radius": 20.0}, compressed_reference=True, note=SMOKE_NOTE,
     ),
+    # small: the reference shape with a 2-epoch warm-up (the measured recipe that passes the
+    # constant-velocity floor after about 400 steps, issue 13), plateau point, decay to 1e-4
     "small": Scale(
-        "small", epochs=12, synthetic_train=2048, synthetic_val=512, limit_train=20000,
-        limit_val=4000, compressed_reference=True,
-        note="Small size ranks the rows on synthetic data; it is not the paper's protocol.",
+        "small", epochs=5, synthetic_train=2048, synthetic_val=256, limit_train=20000,
+        limit_val=4000, synthetic_options={"map_radius": 20.0}, lr_milestones=(0, 2, 3, 4),
+        lr_values=(5e-5, 5e-4, 3e-4, 1e-4), note=SMALL_NOTE,
     ),
     "paper": Scale("paper", epochs=50, synthetic_train=20000, synthetic_val=4000,
                    comparable_with_paper=True),

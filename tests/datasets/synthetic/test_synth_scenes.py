@@ -34,27 +34,42 @@ def test_same_seed_same_scene() -> None:
 
 
 def test_focal_difficulty_varies(scenes) -> None:
-    ambiguous = easy = hard = turned_in_future = 0
+    turned_in_future = easy = hard = 0
     for sc in scenes:
         xy = sc.positions[sc.focal]
         past, future = _heading_change(xy[:50]), _heading_change(xy[49:])
         if sc.focal_mode == "branch":
-            ambiguous += 1
             assert sc.network.kind in ("crossroads", "tjunction")
         if past < 0.1 and future > np.deg2rad(45):
             turned_in_future += 1  # straight history, turning future: only the map hints at it
-        # constant-velocity extrapolation from the last 0.5 s: easy cases are near-perfect
+        # constant-velocity extrapolation from the last 0.5 s over the 6 s horizon
         cv = xy[49] + (xy[49] - xy[44]) / 0.5 * 6.0
         fde = float(np.hypot(*(cv - xy[109])))
-        easy += fde < 2.0
-        hard += fde > 15.0
-    assert ambiguous >= 4 and turned_in_future >= 3 and easy >= 2 and hard >= 5
+        easy += fde < 8.0
+        hard += fde > 20.0
+    assert turned_in_future >= 3 and easy >= 2 and hard >= 5
+
+
+def test_focal_agents_are_mined_for_manoeuvres(scenes) -> None:
+    """Most focal agents do something (AV1-style mining); each mode's focal does what it says."""
+    modes = [sc.focal_mode for sc in scenes]
+    assert sum(m in ("turn", "branch", "speed", "lane_change") for m in modes) >= 0.75 * len(modes)
+    assert modes.count("turn") >= 0.3 * len(modes)
+    for sc in scenes:
+        xy, t_obs = sc.positions[sc.focal], 49
+        if sc.focal_mode == "turn":  # measured on the noisy output, the clean threshold is 0.6
+            assert _heading_change(xy[t_obs:]) > 0.45, sc.focal_mode
+        if sc.focal_mode == "speed":
+            v = np.hypot(*np.diff(pl.moving_average(xy, 5, axis=0), axis=0).T) / 0.1
+            v_obs, v_future = v[t_obs - 3], v[t_obs + 2 : -3]
+            stops_or_starts = v_future.min() < 1.0 or v_obs < 1.5
+            assert stops_or_starts or abs(v_future[-1] - v_obs) > 2.0, (v_obs, v_future[-1])
 
 
 def test_branch_choice_is_independent_of_the_history() -> None:
     """Focal agents in "branch" mode with the same kind of history turn every way."""
     turns = set()
-    for i in range(60):
+    for i in range(120):
         sc = draw_av2_scene(scene_rng(21, "train", i))[0]
         if sc.focal_mode != "branch":
             continue
