@@ -73,11 +73,7 @@ def test_values_round_trip(value):
     assert type(parse_value(format_value(value))) is type(value)
 
 
-def test_unknown_keys_and_malformed_pairs_are_refused():
-    from trajbench.features.config import FeatureConfig
-
-    with pytest.raises(UsageError, match="--set bogus: not a field of FeatureConfig"):
-        parse_assignments(["bogus=1"], "--set", fields_of=FeatureConfig)
+def test_malformed_pairs_are_refused():
     with pytest.raises(UsageError, match="--option: expected KEY=VALUE"):
         parse_assignments(["map_radius"], "--option")
 

@@ -49,7 +49,12 @@ def test_every_table_runs_at_a_tiny_size(table, workdir):
     if table == "ablation":
         trained = [r for r in result.rows if r.predictor != "constant_velocity"]
         assert all(r.learning is not None for r in trained)
-        assert "Learned rows beating the constant-velocity floor" in text
+        assert "Learned rows beating the constant-velocity floor on minFDE6" in text
+        assert "Learned rows beating the constant-velocity floor on brier-minFDE6" in text
+        assert data["header"]["training_revisions"].endswith(f"({len(trained)} runs)")
+        assert "torch capability" in data["header"]["hardware"]
+        for metric in ("min_fde_k6", "brier_min_fde_k6"):  # learning curves beside the table
+            assert (md.parent / f"{md.stem}-{metric}.png").stat().st_size > 1000
     if table == "efficiency":
         assert (md.parent / f"{table}-synthetic-smoke.png").stat().st_size > 1000
         params = {r.label: r.mean("parameters") for r in result.rows}

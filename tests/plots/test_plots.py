@@ -24,6 +24,7 @@ from trajbench.plots import (
     plot_curves,
     plot_efficiency_table,
     plot_scene,
+    plot_val_comparison,
     read_run_log,
 )
 from trajbench.plots.curves import ema
@@ -257,6 +258,28 @@ def test_plot_curves_of_a_real_run(run_dir, tmp_path, capsys):
     assert pixels(rgb, (0xD6, 0x27, 0x28)) > 20  # the best-epoch star (tab:red)
     with pytest.raises(ValueError, match="no validation metric.*'nope'"):
         plot_curves(run_dir, tmp_path / "x.png", metrics=["nope"])
+
+
+def test_plot_compare_runs_against_a_floor(run_dir, tmp_path, capsys):
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "log.jsonl").write_text("\n".join(json.dumps(r) for r in [
+        {"kind": "step", "epoch": 0, "step": 0, "lr": 1e-3, "loss": 5.0},
+        {"kind": "epoch", "epoch": 0, "lr": 1e-3, "steps": 1, "train_loss": 5.0,
+         "val": {"min_fde_k6": 8.0}},
+    ]) + "\n")
+    out = tmp_path / "compare.png"
+    argv = ["plot", "compare", "--run", f"Scene-Base={run_dir}", "--run", f"other={other}",
+            "--floor", "2.5", "--out", str(out)]
+    assert main(argv) == 0
+    assert "2 run(s)" in capsys.readouterr().out
+    rgb = read_png(out, min_width=800, min_height=450)
+    assert pixels(rgb, (0, 0, 0), tol=10) > 200  # the dashed floor line
+    assert pixels(rgb, (0x1F, 0x77, 0xB4)) > 20 and pixels(rgb, (0xFF, 0x7F, 0x0E)) > 20
+    with pytest.raises(ValueError, match="no validation metric 'brier_min_fde_k6'"):
+        plot_val_comparison([("other", other)], tmp_path / "x.png", metric="brier_min_fde_k6")
+    assert main(["plot", "compare", "--run", str(run_dir), "--out", str(out)]) != 0
+    assert "expected LABEL=RUN_DIR" in capsys.readouterr().err
 
 
 def test_resumed_and_torn_log(tmp_path):

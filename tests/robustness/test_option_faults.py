@@ -55,7 +55,8 @@ def test_eval_with_an_unknown_key_writes_nothing(option_root, tmp_path, capsys):
 def test_preprocess_with_an_unknown_feature_key(option_root, tmp_path, capsys):
     _fails(["preprocess", "--dataset", "synthetic", "--root", str(option_root), "--split",
             "val", "--out", str(tmp_path / "c"), "--set", "bogus=1", "--no-progress"],
-           capsys, "--set bogus: not a field of FeatureConfig (fields: layout,")
+           capsys, "the feature config (FeatureConfig): --set bogus: unknown key; valid keys: "
+                   "layout,")
     assert not (tmp_path / "c").exists()
 
 

@@ -58,7 +58,7 @@ def cmd_preprocess(args: argparse.Namespace) -> int:
     from trajbench.features.config import FeatureConfig
 
     adapter = build_adapter(args.dataset, adapter_options(args))
-    overrides = parse_assignments(args.set, "--set", fields_of=FeatureConfig)
+    overrides = parse_assignments(args.set, "--set")  # checked by FeatureConfig.for_dataset
     config = None
     if args.layout or overrides:
         layout = args.layout or adapter.data_format(Path(args.root), args.split)

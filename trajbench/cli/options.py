@@ -10,7 +10,6 @@ a request rendered to argv parses back to the same values (``"true"`` the string
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 from collections.abc import Iterable, Mapping, Sequence
@@ -40,24 +39,15 @@ def format_value(value: Any) -> str:
     return json.dumps(value, allow_nan=False)
 
 
-def parse_assignments(pairs: Iterable[str], flag: str = "--set",
-                      fields_of: type | None = None) -> dict[str, Any]:
-    """``KEY=VALUE`` pairs → dict (`parse_value` values).
-
-    `fields_of`: a dataclass whose field names are the only keys allowed (an unknown key is a
-    `UsageError` listing the fields, raised before anything is written)."""
+def parse_assignments(pairs: Iterable[str], flag: str = "--set") -> dict[str, Any]:
+    """``KEY=VALUE`` pairs → dict (`parse_value` values). Keys and value types are checked
+    against the receiving dataclass by `trajbench.config_fields.check_fields`."""
     out: dict[str, Any] = {}
     for pair in pairs:
         key, sep, value = pair.partition("=")
         if not sep or not key:
             raise UsageError(f"{flag}: expected KEY=VALUE, got {pair!r}")
         out[key] = parse_value(value)
-    if fields_of is not None and dataclasses.is_dataclass(fields_of):
-        known = [f.name for f in dataclasses.fields(fields_of) if f.init]
-        unknown = sorted(set(out) - set(known))
-        if unknown:
-            raise UsageError(f"{flag} {unknown[0]}: not a field of {fields_of.__name__} "
-                             f"(fields: {', '.join(known)})")
     return out
 
 

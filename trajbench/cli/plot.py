@@ -1,5 +1,5 @@
-"""The ``plot`` subcommand (see `trajbench.cli`): ``plot scene``, ``plot curves`` and
-``plot efficiency``, each writing one PNG (headless; `trajbench.plots`)."""
+"""The ``plot`` subcommand (see `trajbench.cli`): ``plot scene``, ``plot curves``,
+``plot compare`` and ``plot efficiency``, each writing one PNG (headless; `trajbench.plots`)."""
 
 from __future__ import annotations
 
@@ -75,6 +75,21 @@ def cmd_plot_curves(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_plot_compare(args: argparse.Namespace) -> int:
+    from trajbench.plots import plot_val_comparison
+
+    runs = []
+    for given in args.run:
+        label, sep, folder = given.partition("=")
+        if not sep or not label or not folder:
+            raise ValueError(f"--run {given!r}: expected LABEL=RUN_DIR")
+        runs.append((label, folder))
+    out = plot_val_comparison(runs, args.out, metric=args.metric, floor=args.floor,
+                              floor_label=args.floor_label, title=args.title, dpi=args.dpi)
+    print(f"wrote {out} ({len(runs)} run(s))")
+    return 0
+
+
 def cmd_plot_efficiency(args: argparse.Namespace) -> int:
     from trajbench.plots import plot_efficiency_table
 
@@ -84,7 +99,7 @@ def cmd_plot_efficiency(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    """Add ``plot scene|curves|efficiency`` to the ``trajbench`` parser."""
+    """Add ``plot scene|curves|compare|efficiency`` to the ``trajbench`` parser."""
     plot = sub.add_parser("plot", help="figures: scenes with predictions, training curves, "
                                        "params vs accuracy")
     plot_sub = plot.add_subparsers(dest="plot_command", metavar="FIGURE", required=True)
@@ -127,6 +142,21 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="EMA weight of the smoothed step loss, in [0, 1) (default 0.9)")
     p.add_argument("--dpi", type=int, default=120)
     p.set_defaults(func=cmd_plot_curves)
+
+    p = plot_sub.add_parser("compare", help="one val metric of several runs against a floor",
+                            description="One validation metric per epoch of several training "
+                                        "runs against the optimiser step (log scale), with an "
+                                        "optional floor line (e.g. constant velocity).")
+    p.add_argument("--run", action="append", required=True, metavar="LABEL=RUN_DIR",
+                   help="a labelled training run folder (repeat per run)")
+    p.add_argument("--out", required=True, help="output .png")
+    p.add_argument("--metric", default="min_fde_k6", help="validation metric (default "
+                   "min_fde_k6)")
+    p.add_argument("--floor", type=float, default=None, help="draw this value as a line")
+    p.add_argument("--floor-label", default="constant velocity")
+    p.add_argument("--title", default=None)
+    p.add_argument("--dpi", type=int, default=120)
+    p.set_defaults(func=cmd_plot_compare)
 
     p = plot_sub.add_parser("efficiency", help="params vs accuracy of an efficiency table",
                             description="The params-vs-accuracy figure of an efficiency "

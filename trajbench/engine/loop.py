@@ -63,6 +63,7 @@ from trajbench.io import atomic_write_text, remove_stale_temp_files
 from trajbench.precision import autocast, upcast
 from trajbench.precision import resolve as resolve_precision
 from trajbench.registry import build_adapter
+from trajbench.revision import git_revision
 
 logger = logging.getLogger(__name__)
 
@@ -340,7 +341,8 @@ def _train(spec: RunSpec, run_dir: Path, workdir: Path, cache_root: Path | None,
         remove_stale_temp_files(run_dir)  # half-written checkpoints of a killed run
         write_config(run_dir, spec, {"workdir": str(workdir), "cache_root": str(cache_root),
                                      "device": str(info.device), "threads": threads,
-                                     "num_workers": num_workers})
+                                     "num_workers": num_workers,
+                                     "git_revision": git_revision()})
     caches = _prepare_data(spec, cache_root, info, progress and main)
 
     # model, optimizer, resume

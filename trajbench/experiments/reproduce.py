@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from trajbench.engine.requests import EvalRequest, TrainRequest
+from trajbench.engine.runs import read_config
 from trajbench.experiments.jobs import DataSource, Job, plan
 from trajbench.experiments.kinds import KINDS, AggregateContext
 from trajbench.experiments.launchers import JobOutcome, Launcher, LocalLauncher
@@ -31,7 +32,8 @@ from trajbench.experiments.specs import (
     load_published,
     load_table,
 )
-from trajbench.experiments.tables import RowResult, TableResult, git_revision, hardware, write_table
+from trajbench.experiments.tables import RowResult, TableResult, hardware, write_table
+from trajbench.revision import git_revision
 
 SYNTHETIC_SEED = 0
 
@@ -141,7 +143,40 @@ def reproduce(table: str | Path | TableSpec, setup: ReproduceSetup,
         png = efficiency_plot(result, Path(setup.results_dir) / f"{stem}.png")
         if png is not None:
             print(f"wrote {png}")
+    for metric in CURVE_METRICS:
+        png = curves_plot(ctx, result, metric, Path(setup.results_dir) / f"{stem}-{metric}.png")
+        if png is not None:
+            print(f"wrote {png}")
     return result, md, js
+
+
+#: metrics whose validation curves (every trained row, one line each) go beside a results file
+CURVE_METRICS = ("min_fde_k6", "brier_min_fde_k6")
+
+
+def curves_plot(ctx: AggregateContext, result: TableResult, metric: str,
+                out: Path) -> Path | None:
+    """Validation `metric` per epoch of every row's first finished training run against the
+    optimiser step, with the constant-velocity row's value as the floor line; None when no row
+    trains or the runs do not log `metric`."""
+    from trajbench.plots import plot_val_comparison
+
+    runs = []
+    for row in ctx.spec.rows:
+        done = [j for j in ctx.finished(row) if j.trains and (j.run_dir / "log.jsonl").is_file()]
+        if done:
+            runs.append((row.label, done[0].run_dir))
+    if not runs:
+        return None
+    floor_row = next((r for r in result.rows if r.predictor == "constant_velocity"), None)
+    floor = floor_row.mean(metric) if floor_row is not None else None
+    header = result.header
+    title = (f"{result.title}: val {metric} ({header['dataset']}, {header['scale']}, "
+             f"{header['precision'].split(' ')[0]}, seed of each row's first run)")
+    try:
+        return plot_val_comparison(runs, out, metric=metric, floor=floor, title=title)
+    except ValueError:  # a run without this metric in its log: no figure rather than a crash
+        return None
 
 
 def efficiency_plot(result: TableResult, out: Path) -> Path | None:
@@ -225,6 +260,21 @@ def _precision_note(precision: str) -> str:
     return f"{precision} (autocast, fp32 weights and optimiser state; not bit-comparable with fp32)"
 
 
+def training_revisions(jobs: list[Job]) -> str | None:
+    """The code revisions the table's training runs were trained at (``config.json`` runtime
+    ``git_revision``), with run counts; None when no job trains."""
+    counts: dict[str, int] = {}
+    for job in jobs:
+        if not job.trains:
+            continue
+        config = read_config(job.run_dir) or {}
+        revision = (config.get("runtime") or {}).get("git_revision") or "not recorded"
+        counts[revision] = counts.get(revision, 0) + 1
+    if not counts:
+        return None
+    return ", ".join(f"{rev} ({n} run{'s' * (n != 1)})" for rev, n in sorted(counts.items()))
+
+
 def _header(ctx: AggregateContext, setup: ReproduceSetup) -> dict[str, Any]:
     scale, source = setup.scale, ctx.source
     seeds = setup.seeds or ctx.spec.seeds
@@ -244,7 +294,8 @@ def _header(ctx: AggregateContext, setup: ReproduceSetup) -> dict[str, Any]:
         "precision": _precision_note(setup.run_precision),
         "runs": len(ctx.jobs),
         "hardware": hardware(),
-        "git_revision": git_revision(Path(__file__).parent),
+        "git_revision": git_revision(),
+        "training_revisions": training_revisions(ctx.jobs),
         "date": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         "scale_note": scale.note or None,
         "comparable_with_paper": scale.comparable_with_paper and source.dataset == "av1",

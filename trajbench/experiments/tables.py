@@ -10,8 +10,6 @@ protocol on the paper's dataset, plainly that the numbers are not comparable wit
 from __future__ import annotations
 
 import math
-import platform
-import subprocess
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -21,6 +19,7 @@ from tabulate import tabulate
 
 from trajbench.evaluation.results import dumps_strict
 from trajbench.io import atomic_write_text
+from trajbench.precision import cpu_info
 
 #: how metric names appear in table headers
 METRIC_LABELS = {
@@ -157,9 +156,10 @@ def to_markdown(result: TableResult) -> str:
         ]
     lines += [f"- **{k}**: {v}" for k, v in h.items()
               if k != "comparable_with_paper" and v is not None]
-    floor = floor_summary(result)
-    if floor:
-        lines += ["", floor]
+    for metric in FLOOR_METRICS:
+        floor = floor_summary(result, metric)
+        if floor:
+            lines += ["", floor]
     lines += ["", tabulate(markdown_rows(result), headers=headers, tablefmt="github",
                            disable_numparse=True), ""]
     sources = sorted({(r.label, r.published_source) for r in result.rows if r.published_source})
@@ -170,6 +170,10 @@ def to_markdown(result: TableResult) -> str:
     for section in result.sections:
         lines += ["", section]
     return "\n".join(lines) + "\n"
+
+
+#: the metrics on which the results file counts the learned rows that beat constant velocity
+FLOOR_METRICS = ("min_fde_k6", "brier_min_fde_k6")
 
 
 def floor_summary(result: TableResult, metric: str = "min_fde_k6") -> str | None:
@@ -197,23 +201,9 @@ def write_table(result: TableResult, out_dir: Path, stem: str) -> tuple[Path, Pa
     return md, js
 
 
-def git_revision(folder: Path) -> str:
-    """``<short sha>`` (``+dirty`` with local changes) of the checkout holding `folder`."""
-    try:
-        sha = subprocess.run(["git", "-C", str(folder), "rev-parse", "--short", "HEAD"],
-                             capture_output=True, text=True, timeout=10, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(folder), "status", "--porcelain",
-                                "--untracked-files=no"], capture_output=True, text=True,
-                               timeout=10).stdout.strip()
-        return sha + ("+dirty" if dirty else "")
-    except (OSError, subprocess.SubprocessError):
-        return "unknown (not a git checkout)"
-
-
 def hardware() -> str:
-    """CPU/GPU and thread count, in words."""
-    cpu = platform.processor() or platform.machine()
-    text = f"{cpu}, {torch.get_num_threads()} torch threads"
+    """CPU (model, torch capability, bf16 flags), thread count and GPUs, in words."""
+    text = f"{cpu_info().describe()}; {torch.get_num_threads()} torch threads"
     if torch.cuda.is_available():
         text += f", {torch.cuda.device_count()} x {torch.cuda.get_device_name(0)}"
     return text

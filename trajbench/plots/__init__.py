@@ -6,7 +6,8 @@ pyplot state is touched (figures are `matplotlib.figure.Figure` objects on an Ag
 
 * `plot_scene`: one scenario's map, tracks and ground truth with the K trajectories of one or
   more prediction stores side by side (`trajbench.plots.scene`);
-* `plot_curves`: a training run's loss, validation metrics and learning rate
+* `plot_curves`: a training run's loss, validation metrics and learning rate, and
+  `plot_val_comparison`: one validation metric of several runs against a floor
   (`trajbench.plots.curves`);
 * `params_vs_accuracy` / `plot_efficiency_table`: parameters against accuracy
   (`trajbench.plots.efficiency`).
@@ -14,7 +15,7 @@ pyplot state is touched (figures are `matplotlib.figure.Figure` objects on an Ag
 
 from __future__ import annotations
 
-from trajbench.plots.curves import plot_curves, read_run_log
+from trajbench.plots.curves import plot_curves, plot_val_comparison, read_run_log
 from trajbench.plots.efficiency import params_vs_accuracy, plot_efficiency_table
 from trajbench.plots.scene import (
     ScenarioNotFoundError,
@@ -31,5 +32,6 @@ __all__ = [
     "plot_curves",
     "plot_efficiency_table",
     "plot_scene",
+    "plot_val_comparison",
     "read_run_log",
 ]

@@ -223,3 +223,37 @@ def _draw_val(ax, log: RunLog, metrics: Sequence[str]) -> None:
     ax.xaxis.get_major_locator().set_params(integer=True)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="best", framealpha=0.85)
+
+
+def plot_val_comparison(runs: Sequence[tuple[str, str | Path]], out: str | Path,
+                        metric: str = "min_fde_k6", floor: float | None = None,
+                        floor_label: str = "constant velocity", title: str | None = None,
+                        dpi: int = 120) -> Path:
+    """One validation `metric` against the optimiser step for several runs (``(label,
+    run_dir)`` pairs, one line each), with an optional horizontal `floor` (e.g. constant
+    velocity's value on the same split). Every run must log `metric` (``ValueError`` naming the
+    log otherwise). Returns the PNG path."""
+    if not runs:
+        raise ValueError("nothing to plot: give at least one run")
+    fig = new_figure(8.0, 4.8, dpi)
+    ax = fig.subplots(1, 1)
+    for i, (label, run_dir) in enumerate(runs):
+        log = read_run_log(run_dir)
+        if metric not in log.val_metrics():
+            raise ValueError(f"{log.path}: no validation metric {metric!r}; the log has "
+                             f"{log.val_metrics() or 'no validation'}")
+        ends = _epoch_end_steps(log)
+        rows = [r for r in log.epochs if r.get("val")]
+        x = np.array([ends[r["epoch"]] for r in rows])
+        ax.plot(x, _values(rows, metric, "val"), "o-", ms=4, lw=1.3, color=f"C{i}",
+                label=label)
+    if floor is not None:
+        ax.axhline(floor, color="black", ls="--", lw=1.2, label=f"{floor_label} ({floor:.3f})")
+    ax.set_xlabel("optimiser step")
+    ax.set_ylabel(f"val {metric} (m; lower is better)")
+    ax.set_yscale("log")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8, loc="best", framealpha=0.85)
+    ax.set_title(title or f"validation {metric} per epoch", fontsize=10)
+    fig.tight_layout()
+    return save_png(fig, out)
