@@ -171,8 +171,8 @@ def curves_plot(ctx: AggregateContext, result: TableResult, metric: str,
     floor_row = next((r for r in result.rows if r.predictor == "constant_velocity"), None)
     floor = floor_row.mean(metric) if floor_row is not None else None
     header = result.header
-    title = (f"{result.title}: val {metric} ({header['dataset']}, {header['scale']}, "
-             f"{header['precision'].split(' ')[0]}, seed of each row's first run)")
+    title = (f"val {metric}: {ctx.spec.name}, {header['dataset']}, {header['scale']}, "
+             f"{header['precision'].split(' ')[0]}, first seed of each row")
     try:
         return plot_val_comparison(runs, out, metric=metric, floor=floor, title=title)
     except ValueError:  # a run without this metric in its log: no figure rather than a crash

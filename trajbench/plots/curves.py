@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from matplotlib.ticker import FuncFormatter
 
 from trajbench.plots._canvas import new_figure, save_png
 
@@ -252,6 +253,9 @@ def plot_val_comparison(runs: Sequence[tuple[str, str | Path]], out: str | Path,
     ax.set_xlabel("optimiser step")
     ax.set_ylabel(f"val {metric} (m; lower is better)")
     ax.set_yscale("log")
+    plain = FuncFormatter(lambda value, _: f"{value:g}")  # 2, 3, 4 rather than 2 x 10^0
+    ax.yaxis.set_major_formatter(plain)
+    ax.yaxis.set_minor_formatter(plain)
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8, loc="best", framealpha=0.85)
     ax.set_title(title or f"validation {metric} per epoch", fontsize=10)
