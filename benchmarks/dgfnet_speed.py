@@ -6,7 +6,7 @@ Usage: ``python benchmarks/dgfnet_speed.py --json OUT.json [--threads 2] [--repe
 Inputs are random but well-formed padded batches (``tests/support/dgfnet_synthetic.py``) of
 fixed scene sizes (actors x lane segments): 16 scenes for the batch-16 numbers and one 15x123
 scene for batch 1. A training step is forward, loss, backward and an Adam step. Times are the
-median of ``--repeats`` runs after one warm-up run (5x as many for the short batch-1 forward).
+median of ``--repeats`` runs after two warm-up runs (5x as many for the short batch-1 forward).
 ``--checkpoint-fusion`` times the model built with ``checkpoint_fusion=True`` (recomputed fusion
 tiles: less training memory, slower); peak RSS is per process, so compare it across runs.
 
@@ -116,11 +116,18 @@ def reference_style_fusion(self: FusionNet, actors, lanes, agent_mask, lane_mask
     return torch.stack(outs)
 
 
+#: untimed runs of every function before the timed ones: the first two training steps of a
+#: process are 1.5-2.5x slower than the rest (allocator growth, oneDNN kernel setup; measured on
+#: an AMD EPYC in issue 13), so one warm-up run biased the medians of 3-5 repeats
+WARMUP_RUNS = 2
+
+
 def _median_times(fns: dict, repeats: int) -> dict:
-    """Median run time of each function after one warm-up run each, the functions taking
-    turns in every repeat."""
-    for fn in fns.values():
-        fn()  # warm-up
+    """Median run time of each function after `WARMUP_RUNS` untimed runs each, the functions
+    taking turns in every repeat."""
+    for _ in range(WARMUP_RUNS):
+        for fn in fns.values():
+            fn()
     times: dict = {name: [] for name in fns}
     for _ in range(repeats):
         for name, fn in fns.items():

@@ -3,10 +3,14 @@
 Layer 0: no engine or CLI imports, and torch is imported inside the functions only, so that the
 request types (and the CLI that builds them) can name the precisions without importing torch.
 
-* `resolve` turns a requested precision into the one that runs: ``auto`` is ``bf16`` where the
-  hardware has bf16 (a CUDA device with native bf16; a CPU with AMX-BF16 or AVX512-BF16 whose
-  torch kernels run at AVX512, see `CpuInfo.bf16`), else ``fp32``. ``bf16`` where the hardware
-  lacks it prints one warning line (it runs, but much slower) and stays ``bf16``.
+* `resolve` turns a requested precision into the one that runs: ``auto`` is ``bf16`` where bf16
+  pays (a CUDA device with native bf16; a CPU with AMX-BF16 whose torch kernels run at AVX512,
+  see `CpuInfo.bf16_pays`), else ``fp32``. AVX512-BF16 alone is bf16 hardware but not enough:
+  on an AMD EPYC with avx512_bf16 and no AMX (issue 13) a DGFNet training step on the 16
+  reference scene sizes ran only 1.15x faster in bf16 and one on the smoke table's scenes
+  (about 60 tokens) 0.9x, so ``auto`` stays fp32 there while ``bf16`` runs without a warning.
+  ``bf16`` where the hardware lacks it prints one warning line (it runs, but much slower) and
+  stays ``bf16``.
 * `autocast` is the context the forward passes run in: nothing at all for ``fp32`` (so the fp32
   path is bit-identical to code that knows nothing of precisions), ``torch.autocast`` with
   bfloat16 for ``bf16``. Autocast casts per op, so the weights, their gradients and Adam's
@@ -54,6 +58,8 @@ PRECISIONS = ("fp32", "bf16", "auto")
 CONCRETE = ("fp32", "bf16")
 #: ``/proc/cpuinfo`` flags that mean bf16 arithmetic in hardware (x86)
 BF16_FLAGS = ("amx_bf16", "avx512_bf16")
+#: the flag with which bf16 pays on a CPU (matrix tiles: a large bf16 matmul ~7x fp32)
+FAST_BF16_FLAG = "amx_bf16"
 #: flags reported by `cpu_info` (whichever of these the CPU has)
 REPORTED_FLAGS = ("avx2", "avx512f", "avx512_vnni", "avx_vnni", "avx512_bf16", "avx512_fp16",
                   "amx_tile", "amx_bf16", "amx_int8", "bf16", "sve", "sve2")
@@ -81,6 +87,11 @@ class CpuInfo:
         return (any(f in self.flags for f in BF16_FLAGS)
                 and self.capability.upper().startswith(BF16_CAPABILITIES))
 
+    @property
+    def bf16_pays(self) -> bool:
+        """bf16 hardware that makes training faster: AMX-BF16 (what ``auto`` picks bf16 for)."""
+        return self.bf16 and FAST_BF16_FLAG in self.flags
+
     def describe(self) -> str:
         bf16 = [f for f in BF16_FLAGS if f in self.flags]
         return (f"{self.model}; torch capability {self.capability}; "
@@ -88,7 +99,7 @@ class CpuInfo:
 
     def to_dict(self) -> dict[str, Any]:
         return {"model": self.model, "capability": self.capability, "flags": list(self.flags),
-                "bf16": self.bf16}
+                "bf16": self.bf16, "bf16_pays": self.bf16_pays}
 
 
 def parse_cpuinfo(text: str, capability: str) -> CpuInfo:
@@ -127,28 +138,29 @@ def device_type(device: str | torch.device) -> str:
     return torch.device(device).type
 
 
-def hardware_bf16(device: str | torch.device) -> tuple[bool, str]:
-    """Whether `device` has bf16 in hardware, and the device in words (for messages)."""
+def hardware_bf16(device: str | torch.device) -> tuple[bool, bool, str]:
+    """Whether `device` has bf16 in hardware, whether bf16 pays there (what ``auto`` follows:
+    native on CUDA, `CpuInfo.bf16_pays` on a CPU), and the device in words (for messages)."""
     import torch
 
     kind = device_type(device)
     if kind == "cuda":
         if not torch.cuda.is_available():
-            return False, "CUDA (not available)"
+            return False, False, "CUDA (not available)"
         try:
             native = torch.cuda.is_bf16_supported(including_emulation=False)
         except TypeError:  # torch without the keyword
             native = torch.cuda.is_bf16_supported()
-        return bool(native), torch.cuda.get_device_name()
+        return bool(native), bool(native), torch.cuda.get_device_name()
     if kind == "cpu":
         info = cpu_info()
-        return info.bf16, info.describe()
-    return False, kind
+        return info.bf16, info.bf16_pays, info.describe()
+    return False, False, kind
 
 
 def resolve(precision: str, device: str | torch.device = "auto", *, warn: bool = True) -> str:
     """The precision that runs on `device`: `precision` itself for ``fp32`` / ``bf16``, for
-    ``auto`` ``bf16`` where `hardware_bf16` says so, else ``fp32``.
+    ``auto`` ``bf16`` where `hardware_bf16` says bf16 pays, else ``fp32``.
 
     ``bf16`` on hardware without bf16 prints one warning line to stderr (once per process and
     device) and is kept. Raises ValueError for another name."""
@@ -156,9 +168,9 @@ def resolve(precision: str, device: str | torch.device = "auto", *, warn: bool =
         raise ValueError(f"unknown precision {precision!r}; use one of {', '.join(PRECISIONS)}")
     if precision == "fp32":
         return "fp32"
-    has_bf16, what = hardware_bf16(device)
+    has_bf16, pays, what = hardware_bf16(device)
     if precision == "auto":
-        return "bf16" if has_bf16 else "fp32"
+        return "bf16" if pays else "fp32"
     if not has_bf16 and warn:
         message = f"warning: --precision bf16 on hardware without bf16 ({what}): {SLOW_BF16}"
         if message not in _warned:

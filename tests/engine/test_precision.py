@@ -22,6 +22,9 @@ SAPPHIRE_RAPIDS = ("model name\t: Intel(R) Xeon(R) Platinum 8480+\n"
                    "flags\t\t: fpu sse2 avx2 avx512f avx512_bf16 amx_bf16 amx_tile\n")
 EPYC_ZEN2 = ("model name\t: AMD EPYC 7B12 64-Core Processor\n"
              "flags\t\t: fpu sse2 avx2 fma\n")
+#: bf16 hardware (AVX512-BF16) without AMX: bf16 runs, but does not pay (`CpuInfo.bf16_pays`)
+EPYC_ZEN4 = ("model name\t: AMD EPYC\n"
+             "flags\t\t: fpu sse2 avx2 avx512f avx512_vnni avx512_bf16\n")
 #: a spec built by hand (no data needed); its fp32 id was computed with the trajbench before
 #: precisions existed (``git show 81a883d:trajbench/engine/runs.py``)
 SPEC = dict(predictor="dgfnet", predictor_config={"d_embed": 16, "tau": 5.0}, dataset="av1",
@@ -50,16 +53,25 @@ def test_cpu_detection_needs_a_bf16_flag_and_avx512_kernels():
     assert not P.parse_cpuinfo(EPYC_ZEN2, "AVX2").bf16
     assert not P.parse_cpuinfo(SAPPHIRE_RAPIDS, "AVX2").bf16  # torch's kernels capped at AVX2
     assert not P.parse_cpuinfo("", "AVX512").bf16  # no /proc/cpuinfo: no claim
+    assert spr.bf16_pays
+    zen4 = P.parse_cpuinfo(EPYC_ZEN4, "AVX512")
+    assert zen4.bf16 and not zen4.bf16_pays  # AVX512-BF16 without AMX
     here = P.cpu_info()
     assert here.capability == torch.backends.cpu.get_cpu_capability()
-    assert json.loads(json.dumps(here.to_dict()))["bf16"] == here.bf16
+    written = json.loads(json.dumps(here.to_dict()))
+    assert written["bf16"] == here.bf16 and written["bf16_pays"] == here.bf16_pays
 
 
-def test_auto_resolves_to_what_the_hardware_has(bf16_cpu, monkeypatch):
+def test_auto_resolves_to_what_the_hardware_has(bf16_cpu, monkeypatch, capsys):
     assert P.resolve("auto", "cpu") == "bf16"
     assert P.resolve("fp32", "cpu") == "fp32" and P.resolve("bf16", "cpu") == "bf16"
     monkeypatch.setattr(P, "cpu_info", lambda: P.parse_cpuinfo(EPYC_ZEN2, "AVX2"))
     assert P.resolve("auto", "cpu") == "fp32"
+    monkeypatch.setattr(P, "cpu_info", lambda: P.parse_cpuinfo(EPYC_ZEN4, "AVX512"))
+    monkeypatch.setattr(P, "_warned", set())
+    assert P.resolve("auto", "cpu") == "fp32"  # bf16 hardware, but it does not pay
+    assert P.resolve("bf16", "cpu") == "bf16"
+    assert capsys.readouterr().err == ""  # bf16 hardware: no slow-bf16 warning
     with pytest.raises(ValueError, match="unknown precision 'fp16'"):
         P.resolve("fp16", "cpu")
 
@@ -67,7 +79,7 @@ def test_auto_resolves_to_what_the_hardware_has(bf16_cpu, monkeypatch):
 def test_auto_on_this_machine_follows_its_cpu():
     if torch.cuda.is_available():
         pytest.skip("auto resolves for CUDA here")
-    assert P.resolve("auto", "auto") == ("bf16" if P.cpu_info().bf16 else "fp32")
+    assert P.resolve("auto", "auto") == ("bf16" if P.cpu_info().bf16_pays else "fp32")
 
 
 def test_bf16_without_bf16_hardware_warns_once_and_runs(no_bf16_cpu, capsys):
@@ -141,8 +153,8 @@ def test_one_bf16_epoch_trains_and_evaluates(synthetic_av1_root, tmp_path):
     assert fp32.metrics.provenance["extra"]["precision"] == "fp32"
 
 
-def test_a_table_planned_in_bf16_gets_its_own_jobs_and_results_file(synthetic_av1_root,
-                                                                     tmp_path, bf16_cpu):
+def test_a_table_planned_in_bf16_gets_its_own_jobs_and_the_scale_names_its_file(
+        synthetic_av1_root, tmp_path, bf16_cpu):
     from trajbench.experiments.jobs import DataSource, plan
     from trajbench.experiments.reproduce import ReproduceSetup, _precision_note
     from trajbench.experiments.specs import SCALES, load_table
@@ -161,7 +173,15 @@ def test_a_table_planned_in_bf16_gets_its_own_jobs_and_results_file(synthetic_av
             assert job.id == run_hash(resolve_train(job.training, 1))
     with pytest.raises(ValueError, match="concrete precision"):
         plan(spec, source, scale, tmp_path, precision="auto")
+    # smoke's own precision is auto: bf16 on this (patched) CPU, under the plain file name; a
+    # precision other than the scale's gets its own file
+    assert ReproduceSetup().run_precision == "bf16"
     assert ReproduceSetup().stem("ablation") == "ablation-synthetic-smoke"
-    assert ReproduceSetup(precision="bf16").stem("ablation") == "ablation-synthetic-smoke-bf16"
+    assert ReproduceSetup(precision="bf16").stem("ablation") == "ablation-synthetic-smoke"
+    assert ReproduceSetup(precision="fp32").stem("ablation") == "ablation-synthetic-smoke-fp32"
     assert ReproduceSetup(precision="auto").run_precision == "bf16"  # this (patched) CPU has it
+    paper = ReproduceSetup(scale=SCALES["paper"])
+    assert paper.run_precision == "fp32" and paper.stem("ablation") == "ablation-synthetic-paper"
+    assert ReproduceSetup(scale=SCALES["paper"], precision="bf16").stem("ablation") == \
+        "ablation-synthetic-paper-bf16"
     assert _precision_note("fp32") == "fp32" and _precision_note("bf16").startswith("bf16 (")

@@ -15,7 +15,8 @@ from trajbench.experiments.specs import SCALES, Row, TableSpec
 from trajbench.forecast import Forecast
 from trajbench.registry import PREDICTORS
 
-TINY = SCALES["smoke"].with_(epochs=1, batch_size=4, synthetic_train=8, synthetic_val=4)
+TINY = SCALES["smoke"].with_(epochs=1, batch_size=4, synthetic_train=8, synthetic_val=4,
+                              precision="fp32")  # the same arithmetic on every CPU
 TWO_ROWS = TableSpec(name="two_rows", title="Two rows", kind="rows", split="val",
                      metrics=("min_fde_k6", "min_ade_k6"),
                      rows=(Row("Constant velocity", "constant_velocity"),

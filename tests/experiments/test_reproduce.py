@@ -16,8 +16,10 @@ from trajbench.cli.requests import command_line
 from trajbench.experiments.reproduce import ReproduceSetup, pending_requests, reproduce
 from trajbench.experiments.specs import SCALES, load_table
 
-TINY = SCALES["smoke"].with_(epochs=1, batch_size=4, synthetic_train=8, synthetic_val=4)
-TINY_ARGS = ["--epochs", "1", "--batch-size", "4", "--train-scenes", "8", "--val-scenes", "4"]
+TINY = SCALES["smoke"].with_(epochs=1, batch_size=4, synthetic_train=8, synthetic_val=4,
+                              precision="fp32")  # the same arithmetic on every CPU
+TINY_ARGS = ["--epochs", "1", "--batch-size", "4", "--train-scenes", "8", "--val-scenes", "4",
+             "--precision", "fp32"]
 TABLES = ("ablation", "tau", "loss_weights", "ensemble", "hard_samples", "efficiency")
 
 

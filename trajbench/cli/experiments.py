@@ -90,9 +90,11 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch-size", type=int, help="override the scale's batch size")
     p.add_argument("--train-scenes", type=int, help="override the synthetic train size")
     p.add_argument("--val-scenes", type=int, help="override the synthetic val size")
-    add_precision_argument(p, "every training run and evaluation (auto is resolved on this "
+    add_precision_argument(p, "every training run and evaluation (default: the scale's: auto "
+                              "for smoke and small, fp32 for paper; auto is resolved on this "
                               "machine when the table is planned; a bf16 run has its own run "
-                              "id and results file)")
+                              "id, and its own results file where the scale's precision "
+                              "resolves to fp32)", default=None)
     p.add_argument("--plan", action="store_true",
                    help="print one shell command per pending run instead of running "
                         "(same as --launcher plan)")

@@ -105,13 +105,16 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_precision_argument(p: argparse.ArgumentParser, what: str) -> None:
-    """``--precision fp32|bf16|auto`` (shared by train, eval, reproduce and compare)."""
-    p.add_argument("--precision", choices=PRECISIONS, default="fp32",
-                   help=f"numeric precision of {what}: fp32 (default); bf16: bfloat16 autocast "
+def add_precision_argument(p: argparse.ArgumentParser, what: str,
+                           default: str | None = "fp32") -> None:
+    """``--precision fp32|bf16|auto`` (shared by train, eval, reproduce and compare); `default`
+    None leaves the choice to the caller (reproduce: the scale's) and says so in the help."""
+    said = "fp32 (default)" if default == "fp32" else "fp32"
+    p.add_argument("--precision", choices=PRECISIONS, default=default,
+                   help=f"numeric precision of {what}: {said}; bf16: bfloat16 autocast "
                         "with fp32 weights, for CUDA and CPUs with AMX-BF16 / AVX512-BF16 "
-                        "(elsewhere it warns and runs much slower); auto: bf16 where the "
-                        "hardware has it, else fp32")
+                        "(elsewhere it warns and runs much slower); auto: bf16 where it "
+                        "pays (CUDA, CPUs with AMX-BF16), else fp32")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

@@ -11,8 +11,9 @@ Field values are JSON-able (paths as `Path`, sequences as tuples) so that a requ
 round-trips through argv exactly: ``from_argv(to_argv(r)) == r``.
 
 ``precision`` (`trajbench.precision`: ``fp32``, the default; ``bf16``: bfloat16 autocast with
-fp32 weights; ``auto``: bf16 where the hardware has it) stays as asked in the request; the engine
-resolves ``auto`` on the machine that runs it, before the run id is computed.
+fp32 weights; ``auto``: bf16 where it pays, `trajbench.precision.resolve`) stays as asked in
+the request; the engine resolves ``auto`` on the machine that runs it, before the run id is
+computed.
 """
 
 from __future__ import annotations

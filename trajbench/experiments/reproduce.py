@@ -51,8 +51,9 @@ class ReproduceSetup:
     #: where tables are written (None: ``workdir/results``; never into the installed package)
     results: Path | None = None
     progress: bool = True
-    #: of every run and evaluation: ``fp32`` (default), ``bf16`` or ``auto`` (`run_precision`)
-    precision: str = "fp32"
+    #: of every run and evaluation: ``fp32``, ``bf16`` or ``auto`` (`run_precision`); None: the
+    #: scale's (`Scale.precision`)
+    precision: str | None = None
 
     @property
     def results_dir(self) -> Path:
@@ -65,12 +66,23 @@ class ReproduceSetup:
         nodes differ from this machine should be given ``fp32`` or ``bf16`` explicitly."""
         from trajbench.precision import resolve
 
-        return resolve(self.precision, "auto")
+        return resolve(self.requested_precision, "auto")
+
+    @property
+    def requested_precision(self) -> str:
+        """``precision``, or the scale's when none was given."""
+        return self.precision if self.precision is not None else self.scale.precision
 
     def stem(self, table: str) -> str:
-        """The results file name (without suffix) of `table` (``-bf16`` added for bf16)."""
+        """The results file name (without suffix) of `table`: ``<table>-<dataset>-<scale>``,
+        with ``-<precision>`` added when the runs' precision is not what the scale's own
+        precision resolves to here (e.g. ``--precision bf16`` at the fp32 ``paper`` scale). The
+        header always states the precision."""
+        from trajbench.precision import resolve
+
         precision = self.run_precision
-        suffix = "" if precision == "fp32" else f"-{precision}"
+        default = resolve(self.scale.precision, "auto", warn=False)
+        suffix = "" if precision == default else f"-{precision}"
         return f"{table}-{self.dataset}-{self.scale.name}{suffix}"
 
 

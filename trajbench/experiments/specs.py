@@ -42,6 +42,9 @@ class Scale:
     reference schedule's shape (warm-up 5e-5 → 5e-4, decay to 3e-4, then 1e-4) with its
     milestones scaled by ``epochs / 50``, and otherwise the reference schedule itself is used.
     ``note`` says what a run of this scale can and cannot show (written into results files).
+    ``precision`` is what `reproduce` runs when no ``--precision`` is given: ``auto`` (bf16
+    where it pays: CUDA, AMX-BF16 CPUs; `trajbench.precision.resolve`) buys steps at the scales
+    that train on a CPU budget; a table run in its scale's precision has the plain file name.
     """
 
     name: str
@@ -57,6 +60,7 @@ class Scale:
     compressed_reference: bool = False
     comparable_with_paper: bool = False
     note: str = ""
+    precision: str = "fp32"
 
     def with_(self, **overrides: Any) -> Scale:
         return replace(self, **{k: v for k, v in overrides.items() if v is not None})
@@ -85,11 +89,11 @@ class Scale:
 #: epochs of the reference recipe (its milestones are in these epochs)
 REFERENCE_EPOCHS = 50
 
-SMOKE_NOTE = ("Smoke size (16 optimiser steps an epoch, about 96 a row, with the reference "
-              "warm-up compressed to 6 epochs) shows that every row runs the protocol and learns "
-              "(val minFDE6 first → last epoch); it cannot rank the rows or beat the "
-              "constant-velocity floor, which takes DGFNet several hundred steps: use the `small` "
-              "scale to compare rows.")
+SMOKE_NOTE = ("Smoke size (192 train scenes in batches of 8: 24 optimiser steps an epoch, 144 a "
+              "row, with the reference warm-up compressed to 6 epochs) shows that every row runs "
+              "the protocol and learns (val minFDE6 first → last epoch); it cannot rank the rows "
+              "or beat the constant-velocity floor, which takes DGFNet several hundred steps at "
+              "batch 16: use the `small` scale to compare rows.")
 
 SMALL_NOTE = ("Small size (2,048 train scenes, 128 optimiser steps an epoch, 640 a row, map radius "
               "20 m) ranks the rows on synthetic data from one seed; it is not the paper's "
@@ -97,17 +101,21 @@ SMALL_NOTE = ("Small size (2,048 train scenes, 128 optimiser steps an epoch, 640
 
 SCALES = {
     # smoke: minutes on 2 CPU cores; the reference shape (warm-up 5e-5 → 5e-4, decay) compressed
-    # to 6 epochs
+    # to 6 epochs. Batch 8 buys steps: on Agent-Base, 192 scenes at batch 8 (144 steps) took 123 s
+    # and improved val minFDE6 2.41x, 256 scenes at batch 16 (96 steps) 169 s and 1.99x (issue 13,
+    # AMD EPYC, fp32)
     "smoke": Scale(
-        "smoke", epochs=6, synthetic_train=256, synthetic_val=64, limit_train=256, limit_val=64,
+        "smoke", epochs=6, batch_size=8, synthetic_train=192, synthetic_val=64, limit_train=192,
+        limit_val=64,
         synthetic_options={"map_radius": 20.0}, compressed_reference=True, note=SMOKE_NOTE,
+        precision="auto",
     ),
     # small: the reference shape with a 2-epoch warm-up (the measured recipe that passes the
     # constant-velocity floor after about 400 steps, issue 13), plateau point, decay to 1e-4
     "small": Scale(
         "small", epochs=5, synthetic_train=2048, synthetic_val=256, limit_train=20000,
         limit_val=4000, synthetic_options={"map_radius": 20.0}, lr_milestones=(0, 2, 3, 4),
-        lr_values=(5e-5, 5e-4, 3e-4, 1e-4), note=SMALL_NOTE,
+        lr_values=(5e-5, 5e-4, 3e-4, 1e-4), note=SMALL_NOTE, precision="auto",
     ),
     "paper": Scale("paper", epochs=50, synthetic_train=20000, synthetic_val=4000,
                    comparable_with_paper=True),
