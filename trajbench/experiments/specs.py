@@ -89,7 +89,7 @@ class Scale:
 #: epochs of the reference recipe (its milestones are in these epochs)
 REFERENCE_EPOCHS = 50
 
-SMOKE_NOTE = ("Smoke size (192 train scenes in batches of 8: 24 optimiser steps an epoch, 144 a "
+SMOKE_NOTE = ("Smoke size (128 train scenes in batches of 4: 32 optimiser steps an epoch, 192 a "
               "row, with the reference warm-up compressed to 6 epochs) shows that every row runs "
               "the protocol and learns (val minFDE6 first → last epoch); it cannot rank the rows "
               "or beat the constant-velocity floor, which takes DGFNet several hundred steps at "
@@ -101,11 +101,11 @@ SMALL_NOTE = ("Small size (2,048 train scenes, 128 optimiser steps an epoch, 640
 
 SCALES = {
     # smoke: minutes on 2 CPU cores; the reference shape (warm-up 5e-5 → 5e-4, decay) compressed
-    # to 6 epochs. Batch 8 buys steps: on Agent-Base, 192 scenes at batch 8 (144 steps) took 123 s
-    # and improved val minFDE6 2.41x, 256 scenes at batch 16 (96 steps) 169 s and 1.99x (issue 13,
-    # AMD EPYC, fp32)
+    # to 6 epochs. A small batch buys steps (DGFNet has no batch statistics): Agent-Base, 6 epochs,
+    # fp32 on an AMD EPYC (issue 13): 256 scenes x batch 16 (96 steps) 169 s, val minFDE6 improved
+    # 1.99x; 192 x batch 8 (144 steps) 123 s, 2.41x; 128 x batch 4 (192 steps) 89 s, 2.63x
     "smoke": Scale(
-        "smoke", epochs=6, batch_size=8, synthetic_train=192, synthetic_val=64, limit_train=192,
+        "smoke", epochs=6, batch_size=4, synthetic_train=128, synthetic_val=64, limit_train=128,
         limit_val=64,
         synthetic_options={"map_radius": 20.0}, compressed_reference=True, note=SMOKE_NOTE,
         precision="auto",
