@@ -48,6 +48,8 @@ class Hardware:
     bf16: bool
     #: why bf16 is (not) benchmarked here
     bf16_reason: str
+    #: whether ``--precision auto`` picks bf16 here (`trajbench.precision.CpuInfo.bf16_pays`)
+    bf16_pays: bool = False
 
     def info(self, threads: int) -> dict[str, Any]:
         return {
@@ -55,6 +57,7 @@ class Hardware:
             "torch_cpu_capability": self.capability,
             "cpu_flags": self.flags,
             "bf16_hardware": self.bf16,
+            "bf16_pays": self.bf16_pays,
             "torch": torch.__version__,
             "threads": threads,
         }
@@ -80,7 +83,7 @@ def hardware() -> Hardware:
         bf16, reason = False, f"torch CPU capability {capability}: no AVX-512 kernels for bf16"
     else:
         bf16, reason = True, f"{', '.join(bf16_flags)}, torch capability {capability}"
-    return Hardware(cpu.model, capability, present, bf16, reason)
+    return Hardware(cpu.model, capability, present, bf16, reason, cpu.bf16_pays)
 
 
 @dataclass(frozen=True)
