@@ -59,7 +59,8 @@ def test_example_plugin_trains_and_is_compared_with_dgfnet(tmp_path):
     env = _install(EXAMPLE, tmp_path / "site")
     work, results = tmp_path / "work", tmp_path / "results"
     tiny = ["--epochs", "1", "--batch-size", "4", "--train-scenes", "8", "--val-scenes", "4",
-            "--workdir", str(work), "--results", str(results), "--no-progress"]
+            "--workdir", str(work), "--results", str(results), "--no-progress",
+            "--precision", "fp32"]  # smoke's own precision is auto: the same on every CPU
     subprocess.run([sys.executable, "-m", "trajbench", "compare", "--predictors",
                     "my_predictor", "dgfnet", "constant_velocity", "--no-defaults", *tiny],
                    env=env, check=True, capture_output=True, timeout=900)

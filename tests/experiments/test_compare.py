@@ -24,7 +24,8 @@ def test_compare_end_to_end(tmp_path):
     code = main(["compare", "--predictors", "dgfnet_scene_base", "constant_velocity",
                  "--no-defaults", "--workdir", str(tmp_path / "work"), "--results",
                  str(tmp_path / "results"), "--epochs", "1", "--batch-size", "4",
-                 "--train-scenes", "8", "--val-scenes", "6", "--no-progress"])
+                 "--train-scenes", "8", "--val-scenes", "6", "--no-progress",
+                 "--precision", "fp32"])  # smoke's own precision is auto: the same on every CPU
     assert code == 0
     data = json.loads((tmp_path / "results" / "compare-synthetic-smoke.json").read_text())
     rows = {r["label"]: r for r in data["rows"]}
