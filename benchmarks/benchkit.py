@@ -49,7 +49,7 @@ class Hardware:
     #: why bf16 is (not) benchmarked here
     bf16_reason: str
     #: whether ``--precision auto`` picks bf16 here (`trajbench.precision.CpuInfo.bf16_pays`)
-    bf16_pays: bool = False
+    bf16_pays: bool
 
     def info(self, threads: int) -> dict[str, Any]:
         return {

@@ -5,7 +5,7 @@ Usage: ``python benchmarks/profile_dgfnet.py [--precision fp32|bf16] [--threads 
 
 Runs ``--steps`` training steps (forward, loss, backward, Adam) on the 16 reference scene sizes of
 `benchmarks/dgfnet_speed.py` (or, ``--workload fwd_b1``, eval-mode forwards of its batch-1 scene)
-after two warm-up steps and prints two tables: CPU time by op
+after `WARMUP_RUNS` (two) warm-up steps and prints two tables: CPU time by op
 (``--by-shape`` splits it by input shape) and by top-level module, each module's forward wrapped
 in a ``record_function`` (its backward is not attributed to the module: autograd runs it
 outside the forward's scope, so the per-module table is forward time).
@@ -25,7 +25,7 @@ from trajbench.predictors.dgfnet import DGFNet, DGFNetConfig
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "support"))
-from dgfnet_speed import SIZE_B1, SIZES_B16  # noqa: E402
+from dgfnet_speed import SIZE_B1, SIZES_B16, WARMUP_RUNS  # noqa: E402
 from dgfnet_synthetic import random_batch  # noqa: E402
 
 #: the modules whose forward time is reported (attribute names of `DGFNet`)
@@ -76,13 +76,11 @@ def main(argv: list[str] | None = None) -> str:
     precision = resolve(args.precision, "cpu")
     model = DGFNet(DGFNetConfig())
     _wrap_modules(model)
-    model.train()
-    batch = random_batch(SIZES_B16, seed=1)
     opt = torch.optim.Adam(model.parameters(), lr=1e-4)
 
     def forward_b1() -> None:
         with torch.no_grad(), autocast(precision, "cpu"):
-            model(b1)
+            model(batch)
 
     def train_step() -> None:
         with autocast(precision, "cpu"):
@@ -97,22 +95,22 @@ def main(argv: list[str] | None = None) -> str:
 
     if args.workload == "fwd_b1":
         model.eval()
-        b1 = random_batch(SIZE_B1, seed=0)
-        step = forward_b1
+        batch, step = random_batch(SIZE_B1, seed=0), forward_b1
     else:
-        step = train_step
-    for _ in range(2):  # warm-up: the first steps pay for allocator growth and kernel setup
+        model.train()
+        batch, step = random_batch(SIZES_B16, seed=1), train_step
+    for _ in range(WARMUP_RUNS):  # the first steps pay for allocator growth and kernel setup
         step()
     with profile(activities=[ProfilerActivity.CPU], record_shapes=args.by_shape) as prof:
         for _ in range(args.steps):
             step()
-    events = prof.key_averages(group_by_input_shape=args.by_shape)
+    averages = prof.key_averages()
+    events = prof.key_averages(group_by_input_shape=True) if args.by_shape else averages
     ops = events.table(sort_by="self_cpu_time_total", row_limit=args.rows)
-    scopes = [e for e in prof.key_averages() if e.key.startswith("module::")
+    scopes = [e for e in averages if e.key.startswith("module::")
               or e.key in ("loss", "backward", "adam")]
     scopes.sort(key=lambda e: -e.cpu_time_total)
-    total = sum(e.cpu_time_total for e in scopes if not e.key.startswith("module::"))
-    total += sum(e.cpu_time_total for e in scopes if e.key.startswith("module::"))
+    total = sum(e.cpu_time_total for e in scopes)
     lines = [f"{'scope':40s} {'ms/step':>10s} {'share':>7s}"]
     for e in scopes:
         ms = e.cpu_time_total / 1e3 / args.steps
