@@ -27,13 +27,17 @@ def _source(root: Path) -> DataSource:
 def test_plan_hashes_jobs_and_shares_them_between_rows(data_root, tmp_path):
     spec = load_table("ensemble")
     jobs = plan(spec, _source(data_root), SCALES["smoke"], tmp_path / "work")
-    assert len(jobs) == 5  # the single-model and the ensemble rows share the 5 seeds
-    assert sorted(j.seed for j in jobs) == list(range(5))
-    assert len({j.run_dir for j in jobs}) == 5
+    # the single-model, best / worst member and ensemble rows share the 5 seeds; the
+    # constant-velocity floor is one evaluation
+    assert len(jobs) == 6
+    trained = [j for j in jobs if j.trains]
+    assert sorted(j.seed for j in trained) == list(range(5))
+    assert len({j.run_dir for j in jobs}) == 6
     again = plan(spec, _source(data_root), SCALES["smoke"], tmp_path / "work")
     assert [j.run_dir for j in again] == [j.run_dir for j in jobs]
     longer = plan(spec, _source(data_root), SCALES["smoke"].with_(epochs=7), tmp_path / "work")
-    assert not {j.run_dir for j in longer} & {j.run_dir for j in jobs}
+    shared = {j.run_dir for j in longer} & {j.run_dir for j in jobs}
+    assert shared == {j.run_dir for j in jobs if not j.trains}  # only the floor's evaluation
 
 
 def test_a_jobs_id_is_its_run_id_and_names_its_folder(data_root, tmp_path):

@@ -42,7 +42,8 @@ def test_every_table_runs_at_a_tiny_size(table, workdir):
     assert "Not comparable with the paper" in text
     data = json.loads(js.read_text())
     spec = load_table(table)
-    assert [r["label"] for r in data["rows"]] == [r.label for r in spec.rows]
+    # an ensemble table's best / worst member rows name their seed: "<label> (seed N)"
+    assert [r["label"].split(" (seed ")[0] for r in data["rows"]] == [r.label for r in spec.rows]
     for row in result.rows:
         assert row.status == "done", (row.label, row.status)
         for metric in spec.metrics:
@@ -62,10 +63,61 @@ def test_every_table_runs_at_a_tiny_size(table, workdir):
         params = {r.label: r.mean("parameters") for r in result.rows}
         assert params["DGFNet"] == 4_460_327 and params["Constant velocity"] == 0
     if table == "ensemble":
-        single, ensemble = result.rows
-        assert len(single.values["min_fde_k6"]) == 2 and len(ensemble.values["min_fde_k6"]) == 1
+        _check_ensemble_table(result, data, text, md)
+    if table == "hard_samples":
+        _check_hard_samples_table(result, data, text)
     # everything is finished now: the plan is empty and a rerun trains nothing
     assert pending_requests(spec, _setup(workdir, seeds=seeds)) == []
+
+
+def _check_ensemble_table(result, data, text: str, md: Path) -> None:
+    rows = {r.label.split(" (seed ")[0]: r for r in result.rows}
+    single = rows["DGFNet (single model)"]
+    ensemble = rows["DGFNet (K-means ensemble of the seeds)"]
+    assert len(single.values["min_fde_k6"]) == 2 and len(ensemble.values["min_fde_k6"]) == 1
+    per_seed = single.values["brier_min_fde_k6"]  # the first metric picks best and worst
+    best, worst = rows["DGFNet best member"], rows["DGFNet worst member"]
+    assert best.values["brier_min_fde_k6"] == [min(per_seed)]
+    assert worst.values["brier_min_fde_k6"] == [max(per_seed)]
+    assert {best.label[-2], worst.label[-2]} <= {"0", "1"} and best.label.endswith(")")
+    assert rows["Constant velocity (floor)"].mean("min_fde_k6") is not None
+    # the knob study: one member is the model alone (re-sorted modes), whatever the init
+    cells = {(c["init"], c["members"]): c for c in data["knobs"]}
+    assert set(cells) == {("kmeans++", 1), ("kmeans++", 2), ("reference", 1), ("reference", 2)}
+    for init in ("kmeans++", "reference"):
+        alone = cells[(init, 1)]
+        assert alone["subsets"] == [[0], [1]]
+        for m in ("min_fde_k6", "brier_min_fde_k6", "miss_k6"):
+            assert alone["values"][m] == pytest.approx(single.values[m], abs=1e-6)
+    # both seeds with k-means++ seed 0 is the table's ensemble row
+    assert cells[("kmeans++", 2)]["values"]["min_fde_k6"] == pytest.approx(
+        ensemble.values["min_fde_k6"], abs=1e-12)
+    noise = {n["metric"]: n for n in data["seed_noise"]}
+    for m in ("min_fde_k6", "brier_min_fde_k6"):
+        assert noise[m]["gain"] == pytest.approx(ensemble.values[m][0] - single.mean(m))
+        assert noise[m]["std"] == pytest.approx(single.std(m))
+    assert "## Ensemble gain against seed noise" in text
+    assert "## The ensemble's knobs" in text
+    assert (md.parent / f"{md.stem}-knobs.png").stat().st_size > 1000
+    # AV1-format data: the AV1 h5 is written, read back and scored again; AV2 is refused
+    sub = data["submission"]
+    assert sub["format"] == "av1" and sub["path"].endswith(".h5") and sub["bytes"] > 0
+    assert sub["submission_value"] == pytest.approx(sub["store_value"], abs=1e-4)
+    assert sub["other_format"] == "av2" and sub["other_format_refusal"]
+    assert "## Submission format" in text and "--format av1" in text
+
+
+def _check_hard_samples_table(result, data, text: str) -> None:
+    assert "Regression to the mean" in text and data["header"]["caveat"]
+    own = data["own_ranking"]
+    assert set(own) == {r.label for r in result.rows}
+    for label, entry in own.items():
+        for cell in entry.values():
+            if label == "LaneGCN":  # the ranking row: its own ranking is the ranking
+                assert cell["own_ranking"] == pytest.approx(cell["ranked_by"], abs=1e-12)
+            else:  # a row's own hardest k scenes have the largest mean of any k of its scenes
+                assert cell["own_ranking"] >= cell["ranked_by"] - 1e-12
+    assert "## The same subsets ranked by each row's own errors" in text
 
 
 def test_reproduce_resumes_after_kill(workdir, tmp_path):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import pytest
 
 from trajbench.experiments.specs import SpecError, list_tables, load_published, load_table
@@ -51,3 +53,31 @@ def test_bad_specs_name_the_file(tmp_path):
         load_table(bad)
     with pytest.raises(SpecError, match="known tables"):
         load_table("no_such_table")
+
+
+def test_the_ensemble_table_shows_members_floor_and_knobs():
+    spec = load_table("ensemble")
+    assert [(r.predictor, r.member, r.ensemble) for r in spec.rows] == [
+        ("constant_velocity", None, False), ("dgfnet", None, False), ("dgfnet", "best", False),
+        ("dgfnet", "worst", False), ("dgfnet", None, True)]
+    assert spec.knobs is not None and spec.knobs.member_counts == (1, 2, 3, 5)
+    assert spec.knobs.inits == ("kmeans++", "reference") and spec.knobs.seed == 0
+    assert "Regression to the mean" in (load_table("hard_samples").caveat or "")
+
+
+@pytest.mark.parametrize(("extra", "row", "message"), [
+    ("", 'member = "median"', "member must be one of"),
+    ('kind = "rows"', "ensemble = true", "belong to kind = \"ensemble\""),
+    ('kind = "ensemble"\n[knobs]\ninits = ["random"]', "", "inits must be"),
+    ('kind = "ensemble"\n[knobs]\nmember_counts = [0, 2]', "", "member_counts must be positive"),
+    ('kind = "ensemble"\n[knobs]\nmembers = [2]', "", "unknown keys"),
+    ('kind = "rows"\n[knobs]\nseed = 1', "", "[knobs] belongs to"),
+])
+def test_bad_ensemble_specs_name_the_file(tmp_path, extra, row, message):
+    bad = tmp_path / "bad.toml"
+    head, _, knobs = extra.partition("\n")
+    kind = head if head.startswith("kind") else 'kind = "ensemble"'
+    bad.write_text(f'{kind}\nmetrics = ["min_fde_k6"]\n[[rows]]\nlabel = "a"\n'
+                   f'predictor = "dgfnet"\n{row}\n' + (knobs and f"{knobs}\n"))
+    with pytest.raises(SpecError, match=f"bad.toml: .*{re.escape(message)}"):
+        load_table(bad)

@@ -7,22 +7,23 @@
   ``rank_by`` row's per-scene minFDE6;
 * `EfficiencyKind` (``efficiency``): parameters and batch-1 latency beside accuracy.
 
-A kind gets an `AggregateContext` (the spec, every job, the data, the workdir) and fills one
-`RowResult` from the row's finished jobs.
+A kind gets an `AggregateContext` (the spec, every job, the data, the workdir), picks the
+finished jobs a row shows (`select`), fills one `RowResult` from them (`fill`), and may add
+sections and figures to the whole result (`finish`).
 """
 
 from __future__ import annotations
 
-import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from trajbench.evaluation.results import EvalMetrics
 from trajbench.experiments.jobs import DataSource, Job
 from trajbench.experiments.specs import Row, TableSpec
-from trajbench.experiments.tables import RowResult
+from trajbench.experiments.tables import RowResult, TableResult
 
 
 @dataclass(frozen=True)
@@ -34,6 +35,8 @@ class AggregateContext:
     source: DataSource
     workdir: Path
     progress: bool = False
+    #: what a kind computes once per aggregation and reuses across rows (e.g. a scorer)
+    cache: dict[str, Any] = field(default_factory=dict)
 
     def finished(self, row: Row) -> list[Job]:
         return [j for j in self.jobs if j.serves(row) and j.is_evaluated()]
@@ -53,11 +56,31 @@ class TableKind:
         """One phrase for ``reproduce --list``."""
         return self.summary
 
+    def select(self, ctx: AggregateContext, row: Row, done: list[Job]) -> list[Job]:
+        """The finished jobs that `row` shows (default: all of them)."""
+        return done
+
     def fill(self, ctx: AggregateContext, row: Row, result: RowResult, done: list[Job]) -> None:
         for metrics in _all_metrics(done):
             for m in ctx.spec.metrics:
                 if m in metrics.metrics:
                     result.values.setdefault(m, []).append(float(metrics.metrics[m]))
+
+    def finish(self, ctx: AggregateContext, result: TableResult, stem: Path) -> list[Path]:
+        """Add sections (and data in ``result.extra``) after the rows; figures go to
+        ``<stem>-<name>.png``. Returns the figures written (default: none)."""
+        return []
+
+    def curve_runs(self, ctx: AggregateContext) -> list[tuple[str, Path]]:
+        """``(label, run folder)`` of the training runs whose validation curves go beside the
+        table: the first finished seed of every trained row."""
+        runs = []
+        for row in ctx.spec.rows:
+            done = [j for j in ctx.finished(row)
+                    if j.trains and (j.run_dir / "log.jsonl").is_file()]
+            if done:
+                runs.append((row.label, done[0].run_dir))
+        return runs
 
 
 class RowsKind(TableKind):
@@ -68,17 +91,88 @@ class EnsembleKind(TableKind):
     name = "ensemble"
     summary = "trains the seeds, ensembles them"
 
+    def select(self, ctx: AggregateContext, row: Row, done: list[Job]) -> list[Job]:
+        if row.member is None or not done:
+            return done
+        first = ctx.spec.metrics[0]
+        scored = [(m.metrics[first], j.seed, j) for j, m in ((j, j.metrics()) for j in done)
+                  if m is not None and first in m.metrics]
+        if not scored:
+            return []
+        pick = min if row.member == "best" else max
+        return [pick(scored, key=lambda t: (t[0], t[1]))[2]]
+
     def fill(self, ctx: AggregateContext, row: Row, result: RowResult, done: list[Job]) -> None:
+        if row.member is not None:
+            super().fill(ctx, row, result, done)
+            result.label = f"{row.label} (seed {done[0].seed})"
+            return
         if not row.ensemble:
             super().fill(ctx, row, result, done)
             return
         if len(done) < 2:
             result.status = "pending (an ensemble needs 2+ finished seeds)"
             return
-        scored = ensemble_metrics(done, ctx.source, ctx.workdir, ctx.progress)
+        knobs = ctx.spec.knobs
+        scored = _scorer(ctx).score(done, "kmeans++", knobs.seed if knobs else 0)
         for m in ctx.spec.metrics:
             if m in scored["metrics"]:
                 result.values[m] = [float(scored["metrics"][m])]
+
+    def curve_runs(self, ctx: AggregateContext) -> list[tuple[str, Path]]:
+        """Every seed of the single-model row: the curves show the seed noise."""
+        row = next((r for r in ctx.spec.rows if not r.ensemble and r.member is None
+                    and any(j.trains for j in ctx.finished(r))), None)
+        if row is None:
+            return []
+        return [(f"{row.label}, seed {j.seed}", j.run_dir)
+                for j in sorted(ctx.finished(row), key=lambda j: j.seed)
+                if j.trains and (j.run_dir / "log.jsonl").is_file()]
+
+    def finish(self, ctx: AggregateContext, result: TableResult, stem: Path) -> list[Path]:
+        from trajbench.experiments import ensemble_study as study
+
+        row = next((r for r in ctx.spec.rows if r.ensemble), None)
+        done = sorted(ctx.finished(row), key=lambda j: j.seed) if row is not None else []
+        if row is None or len(done) < 2:
+            return []
+        scorer = _scorer(ctx)
+        knobs = ctx.spec.knobs
+        seed = knobs.seed if knobs else 0
+        ensemble = scorer.score(done, "kmeans++", seed)["metrics"]
+        headline: list[str] = [m for m in ("brier_min_fde_k6", "min_fde_k6")
+                               if m in ctx.spec.metrics]
+        members = {m: [float(j.metrics().metrics[m]) for j in done]  # type: ignore[union-attr]
+                   for m in ctx.spec.metrics}
+        noise = [study.SeedNoise(m, members[m], float(ensemble[m])) for m in ctx.spec.metrics]
+        result.sections.append(study.seed_noise_markdown(noise, [j.seed for j in done]))
+        result.extra["seed_noise"] = [n.to_dict() for n in noise]
+        floor_row = next((r for r in result.rows if r.predictor == "constant_velocity"), None)
+        floor: dict[str, float] = {m: v for m in headline
+                 if floor_row is not None and (v := floor_row.mean(m)) is not None}
+        figures = []
+        if knobs is not None:
+            cells = study.knob_study(scorer, done, knobs, ctx.spec.metrics)
+            result.sections.append(study.knob_markdown(cells, headline, floor, knobs.seed))
+            result.extra["knobs"] = [vars(c) for c in cells]
+            png = study.knob_plot(
+                cells, headline, floor, knobs.seed, stem.parent / f"{stem.name}-knobs.png",
+                f"{ctx.spec.name}: ensemble knobs, {ctx.source.dataset}, mean ± std over "
+                f"subsets of {len(done)} seeds")
+            if png is not None:
+                figures.append(png)
+        check = study.submission_check(scorer, done, ctx.spec.split)
+        result.sections.append(study.submission_markdown(check, ctx.spec.split))
+        result.extra["submission"] = check
+        return figures
+
+
+def _scorer(ctx: AggregateContext) -> Any:
+    from trajbench.experiments.ensemble_study import EnsembleScorer
+
+    if "scorer" not in ctx.cache:
+        ctx.cache["scorer"] = EnsembleScorer(ctx.source, ctx.workdir, ctx.progress)
+    return ctx.cache["scorer"]
 
 
 class HardSamplesKind(TableKind):
@@ -111,6 +205,46 @@ class HardSamplesKind(TableKind):
                 key = f"min_fde_k6_top{p:g}pct"
                 result.values.setdefault(key, []).append(float(values[idx.numpy()].mean()))
 
+    def finish(self, ctx: AggregateContext, result: TableResult, stem: Path) -> list[Path]:
+        """The subsets ranked by every row's own per-scene minFDE6 (first seed), beside the
+        ranking row's: the difference is what selecting on a row's own errors adds to it."""
+        from tabulate import tabulate
+
+        from trajbench.metrics.hardest import hardest_subsets
+
+        assert ctx.spec.rank_by is not None
+        selectors = _all_metrics(ctx.finished(ctx.spec.row(ctx.spec.rank_by)))
+        if not selectors:
+            return []
+        ids = np.sort(selectors[0].per_scenario("min_fde_k6")[0])
+        ranking = np.mean([m.aligned(ids) for m in selectors], axis=0)
+        by_ranker = hardest_subsets(ranking, ids.tolist(), ctx.spec.percents)
+        lines, data = [], {}
+        for row in ctx.spec.rows:
+            mine = _all_metrics(ctx.finished(row))
+            if not mine:
+                continue
+            values = mine[0].aligned(ids)
+            own = hardest_subsets(values, ids.tolist(), ctx.spec.percents)
+            cells, entry = [row.label], {}
+            for p in ctx.spec.percents:
+                on_own = float(values[own[p].numpy()].mean())
+                on_ranker = float(values[by_ranker[p].numpy()].mean())
+                entry[f"top{p:g}pct"] = {"own_ranking": on_own, "ranked_by": on_ranker}
+                cells.append(f"{on_own:.3f} / {on_ranker:.3f}")
+            lines.append(cells)
+            data[row.label] = entry
+        headers = ["row"] + [f"top {p:g}%: own / {ctx.spec.rank_by}" for p in ctx.spec.percents]
+        result.sections.append("\n".join([
+            "## The same subsets ranked by each row's own errors", "",
+            f"Each cell: mean minFDE6 over the row's own hardest k % of scenes (ranked by its own "
+            f"per-scene minFDE6, first seed) / over the {ctx.spec.rank_by} ranking used above. "
+            f"For {ctx.spec.rank_by} the two are the same; for the others the gap is the "
+            f"selection effect that the ranking row's numbers carry and theirs do not.", "",
+            tabulate(lines, headers=headers, tablefmt="github", disable_numparse=True)]))
+        result.extra["own_ranking"] = data
+        return []
+
 
 class EfficiencyKind(TableKind):
     name = "efficiency"
@@ -134,35 +268,6 @@ KINDS: dict[str, TableKind] = {k.name: k for k in (RowsKind(), EnsembleKind(),
 
 def _all_metrics(done: list[Job]) -> list[EvalMetrics]:
     return [m for m in (j.metrics() for j in done) if m is not None]
-
-
-def ensemble_metrics(done: list[Job], source: DataSource, workdir: Path,
-                     progress: bool = False) -> dict:
-    """Score of the K-means ensemble of the jobs' stores (cached by the member job ids)."""
-    from trajbench.evaluation.ensemble_stores import ensemble_stores
-    from trajbench.evaluation.ground_truth import load_ground_truth
-    from trajbench.evaluation.results import dumps_strict, restore_non_finite
-    from trajbench.evaluation.scoring import score_store
-    from trajbench.evaluation.store import PredictionStore
-    from trajbench.io import atomic_write_text, stable_digest
-    from trajbench.registry import build_adapter
-
-    key = stable_digest({"members": sorted(j.id for j in done)}, 12)
-    out = Path(workdir) / "ensembles" / key
-    metrics_path = out / "metrics.json"
-    if metrics_path.is_file():
-        return restore_non_finite(json.loads(metrics_path.read_text()))
-    stores = [PredictionStore.read(j.store) for j in done]
-    ensemble = ensemble_stores(stores)
-    ensemble.write(out / "predictions.parquet")
-    adapter = build_adapter(source.dataset, source.options)
-    split = stores[0].provenance.split
-    truth, _ = load_ground_truth(adapter, source.root, split,
-                                 scenario_ids=list(ensemble.scenarios()), progress=progress)
-    protocol = "av1" if adapter.data_format(source.root, split) == "av1" else "av2"
-    scored = score_store(ensemble, truth, protocol=protocol)
-    atomic_write_text(metrics_path, dumps_strict(scored, indent=1))
-    return scored
 
 
 def latency_ms(model, source: DataSource, workdir: Path) -> float | None:

@@ -146,17 +146,19 @@ def reproduce(table: str | Path | TableSpec, setup: ReproduceSetup,
         outcomes = (launcher or LocalLauncher()).launch(jobs)
     ctx = AggregateContext(spec, jobs, source, Path(setup.workdir), setup.progress)
     result = aggregate(ctx, setup, outcomes)
+    stem = setup.stem(spec.name)
+    results_dir = Path(setup.results_dir)
+    figures: list[Path | None] = [*KINDS[spec.kind].finish(ctx, result, results_dir / stem)]
     if finish is not None:
         finish(ctx, result)
-    stem = setup.stem(spec.name)
     md, js = write_table(result, Path(setup.results_dir), stem)
     print(f"wrote {md} and {js}")
     if spec.kind == "efficiency":
-        png = efficiency_plot(result, Path(setup.results_dir) / f"{stem}.png")
-        if png is not None:
-            print(f"wrote {png}")
+        figures.append(efficiency_plot(result, Path(setup.results_dir) / f"{stem}.png"))
     for metric in CURVE_METRICS:
-        png = curves_plot(ctx, result, metric, Path(setup.results_dir) / f"{stem}-{metric}.png")
+        figures.append(curves_plot(ctx, result, metric,
+                                   Path(setup.results_dir) / f"{stem}-{metric}.png"))
+    for png in figures:
         if png is not None:
             print(f"wrote {png}")
     return result, md, js
@@ -173,18 +175,15 @@ def curves_plot(ctx: AggregateContext, result: TableResult, metric: str,
     trains or the runs do not log `metric`."""
     from trajbench.plots import plot_val_comparison
 
-    runs = []
-    for row in ctx.spec.rows:
-        done = [j for j in ctx.finished(row) if j.trains and (j.run_dir / "log.jsonl").is_file()]
-        if done:
-            runs.append((row.label, done[0].run_dir))
+    runs = KINDS[ctx.spec.kind].curve_runs(ctx)
     if not runs:
         return None
     floor_row = next((r for r in result.rows if r.predictor == "constant_velocity"), None)
     floor = floor_row.mean(metric) if floor_row is not None else None
     header = result.header
+    which = "every seed" if ctx.spec.kind == "ensemble" else "first seed of each row"
     title = (f"val {metric}: {ctx.spec.name}, {header['dataset']}, {header['scale']}, "
-             f"{header['precision'].split(' ')[0]}, first seed of each row")
+             f"{header['precision'].split(' ')[0]}, {which}")
     try:
         return plot_val_comparison(runs, out, metric=metric, floor=floor, title=title)
     except ValueError:  # a run without this metric in its log: no figure rather than a crash
@@ -233,6 +232,7 @@ def aggregate(ctx: AggregateContext, setup: ReproduceSetup,
         submitted = [(j, outcomes[j.run_dir]) for j in mine
                      if j.run_dir in outcomes and outcomes[j.run_dir].state == "submitted"]
         done = [j for j in mine if j.is_evaluated()]
+        shown = kind.select(ctx, row, done)
         if failed:
             job, outcome = failed[0]
             result.status = outcome.status(job)
@@ -241,9 +241,9 @@ def aggregate(ctx: AggregateContext, setup: ReproduceSetup,
             result.status = submitted[0][1].status(submitted[0][0])
         elif len(done) < len(mine):
             result.status = f"pending ({len(done)}/{len(mine)} runs)"
-        if done:
-            kind.fill(ctx, row, result, done)
-            result.learning = _learning(done)
+        if shown:
+            kind.fill(ctx, row, result, shown)
+            result.learning = _learning(shown)
         rows.append(result)
     return TableResult(spec.name, spec.title, list(spec.metrics), rows,
                        _header(ctx, setup))
@@ -310,5 +310,6 @@ def _header(ctx: AggregateContext, setup: ReproduceSetup) -> dict[str, Any]:
         "training_revisions": training_revisions(ctx.jobs),
         "date": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         "scale_note": scale.note or None,
+        "caveat": ctx.spec.caveat,
         "comparable_with_paper": scale.comparable_with_paper and source.dataset == "av1",
     }

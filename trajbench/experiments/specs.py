@@ -131,6 +131,26 @@ class Row:
     overrides: dict[str, Any] = field(default_factory=dict)
     published: str | None = None
     ensemble: bool = False
+    #: ensemble tables: ``"best"`` / ``"worst"`` shows the one member seed with the lowest /
+    #: highest value of the table's first metric (`MEMBER_CHOICES`)
+    member: str | None = None
+
+
+#: what a row's ``member`` may pick out of an ensemble's seeds
+MEMBER_CHOICES = ("best", "worst")
+
+
+@dataclass(frozen=True)
+class EnsembleKnobs:
+    """An ensemble table's study of its own knobs, from the member stores (no retraining).
+
+    ``member_counts``: ensembles of every subset of that many seeds (1 = each member alone);
+    ``inits``: K-means initialisations (`trajbench.ensemble`: ``kmeans++`` with ``seed``,
+    ``reference`` = the modes of the subset's lowest seed)."""
+
+    member_counts: tuple[int, ...] = (1, 2, 3, 5)
+    inits: tuple[str, ...] = ("kmeans++", "reference")
+    seed: int = 0
 
 
 @dataclass(frozen=True)
@@ -146,6 +166,11 @@ class TableSpec:
     seeds: int = 1
     rank_by: str | None = None
     percents: tuple[float, ...] = (1, 2, 3, 4, 5)
+    #: a warning written into the results file's header (e.g. the hardest-samples table's
+    #: regression to the mean)
+    caveat: str | None = None
+    #: ensemble tables: the knob study (None: none)
+    knobs: EnsembleKnobs | None = None
     path: Path | None = None
 
     def row(self, label: str) -> Row:
@@ -184,6 +209,7 @@ def load_table(name_or_path: str | Path, folder: Path = LEADERBOARDS) -> TableSp
                 overrides=dict(r.get("set", {})),
                 published=r.get("published"),
                 ensemble=bool(r.get("ensemble", False)),
+                member=r.get("member"),
             )
             for r in raw["rows"]
         )
@@ -197,12 +223,37 @@ def load_table(name_or_path: str | Path, folder: Path = LEADERBOARDS) -> TableSp
             seeds=int(raw.get("seeds", 1)),
             rank_by=raw.get("rank_by"),
             percents=tuple(raw.get("percents", (1, 2, 3, 4, 5))),
+            caveat=raw.get("caveat"),
+            knobs=_knobs(raw["knobs"], path) if "knobs" in raw else None,
             path=path,
         )
     except KeyError as exc:
         raise SpecError(f"{path}: missing required key {exc}") from exc
     _check_spec(spec, path)
     return spec
+
+
+def _knobs(raw: Any, path: Path) -> EnsembleKnobs:
+    """The ``[knobs]`` table of an ensemble spec."""
+    if not isinstance(raw, dict):
+        raise SpecError(f"{path}: [knobs] must be a table")
+    unknown = set(raw) - {"member_counts", "inits", "seed"}
+    if unknown:
+        raise SpecError(f"{path}: [knobs] has unknown keys {sorted(unknown)}")
+    default = EnsembleKnobs()
+    try:
+        knobs = EnsembleKnobs(
+            member_counts=tuple(int(n) for n in raw.get("member_counts", default.member_counts)),
+            inits=tuple(str(i) for i in raw.get("inits", default.inits)),
+            seed=int(raw.get("seed", default.seed)))
+    except (TypeError, ValueError) as exc:
+        raise SpecError(f"{path}: [knobs]: {exc}") from exc
+    if not knobs.member_counts or min(knobs.member_counts) < 1:
+        raise SpecError(f"{path}: [knobs] member_counts must be positive integers")
+    bad = [i for i in knobs.inits if i not in ("kmeans++", "reference")]
+    if bad or not knobs.inits:
+        raise SpecError(f"{path}: [knobs] inits must be 'kmeans++' and/or 'reference', not {bad}")
+    return knobs
 
 
 def _check_spec(spec: TableSpec, path: Path) -> None:
@@ -217,6 +268,15 @@ def _check_spec(spec: TableSpec, path: Path) -> None:
         raise SpecError(f"{path}: duplicate row labels")
     if spec.seeds < 1:
         raise SpecError(f"{path}: seeds must be >= 1")
+    for row in spec.rows:
+        if row.member is not None and row.member not in MEMBER_CHOICES:
+            raise SpecError(f"{path}: row {row.label!r}: member must be one of "
+                            f"{MEMBER_CHOICES}, not {row.member!r}")
+        if (row.member is not None or row.ensemble) and spec.kind != "ensemble":
+            raise SpecError(f"{path}: row {row.label!r}: member / ensemble rows belong to "
+                            f"kind = \"ensemble\" tables")
+    if spec.knobs is not None and spec.kind != "ensemble":
+        raise SpecError(f"{path}: [knobs] belongs to kind = \"ensemble\" tables")
     problem = KINDS[spec.kind].check(spec)
     if problem:
         raise SpecError(f"{path}: {problem}")
