@@ -10,8 +10,10 @@
 * `submission_check`: the ensemble through the submission writer of the data's format, read
   back and scored again; the other format's writer is asked too, and its refusal is reported.
 
-Members are always taken in seed order, so the reference-model init of a subset starts from the
-modes of its lowest seed.
+Members are always taken in seed order. The reference-model init of a subset starts from the
+modes of its member with the lowest brier-minFDE6 on the table's split (reference spec section
+8: "the model with the best val brier"; choosing on the evaluated split makes that init mildly
+optimistic, which the results file says).
 """
 
 from __future__ import annotations
@@ -49,13 +51,29 @@ class EnsembleScorer:
         return self._stores[job.id]
 
     @staticmethod
-    def key(jobs: Sequence[Job], init: str = "kmeans++", seed: int = 0) -> str:
+    def reference_member(jobs: Sequence[Job], metric: str = "brier_min_fde_k6") -> int:
+        """Index (in seed order) of the member with the lowest `metric` (ties: lower seed)."""
+        members = sorted(jobs, key=lambda j: j.seed)
+        values = []
+        for job in members:
+            metrics = job.metrics()
+            if metrics is None or metric not in metrics.metrics:
+                raise ValueError(f"{job.metrics_path}: no {metric} to pick the reference model")
+            values.append(float(metrics.metrics[metric]))
+        return int(np.argmin(values))
+
+    @classmethod
+    def key(cls, jobs: Sequence[Job], init: str = "kmeans++", seed: int = 0) -> str:
         """The cache key of an ensemble: its members (in seed order) and settings."""
         from trajbench.io import stable_digest
 
         members = [j.id for j in sorted(jobs, key=lambda j: j.seed)]
-        return stable_digest({"members": members, "init": init, "seed": seed,
-                              "k": ENSEMBLE_MODES}, 12)
+        settings: dict[str, Any] = {"members": members, "init": init, "k": ENSEMBLE_MODES}
+        if init == "kmeans++":
+            settings["seed"] = seed
+        else:
+            settings["reference_member"] = cls.reference_member(jobs)
+        return stable_digest(settings, 12)
 
     def folder(self, jobs: Sequence[Job], init: str = "kmeans++", seed: int = 0) -> Path:
         return self.workdir / "ensembles" / self.key(jobs, init, seed)
@@ -109,15 +127,40 @@ class EnsembleScorer:
             return restore_non_finite(json.loads(metrics_path.read_text()))
         members = sorted(jobs, key=lambda j: j.seed)
         stores = [self.store(j) for j in members]
+        reference = self.reference_member(members) if init == "reference" else 0
         ensemble = ensemble_stores(stores, k=ENSEMBLE_MODES, init=init, seed=seed,
+                                   reference_model=reference,
                                    names=[str(j.store) for j in members])
         ensemble.write(out / "predictions.parquet")
         truth = self._ground_truth(stores[0])
         scored = score_store(ensemble, truth, protocol=self.protocol(stores[0].provenance.split))
         scored["members"] = [{"seed": j.seed, "id": j.id} for j in members]
-        scored["ensemble"] = {"init": init, "seed": seed, "k": ENSEMBLE_MODES}
+        scored["ensemble"] = {"init": init, "k": ENSEMBLE_MODES, **(
+            {"seed": seed} if init == "kmeans++" else {"reference_seed": members[reference].seed})}
         atomic_write_text(metrics_path, dumps_strict(scored, indent=1))
         return scored
+
+
+    def pooled_oracle(self, jobs: Sequence[Job]) -> float:
+        """minFDE of the best of all M x 6 candidates of the members (mean over the scored
+        tracks, official protocol): how close the pooled modes come before any merge."""
+        from trajbench.evaluation.scoring import score_store
+        from trajbench.evaluation.store import Provenance, match_pairs
+
+        members = sorted(jobs, key=lambda j: j.seed)
+        ref = self.store(members[0])
+        aligned = [ref] + [st.take(match_pairs(st.pairs(), ref.pairs()))
+                           for st in (self.store(j) for j in members[1:])]
+        pooled = PredictionStore(
+            ref.scenario_ids, ref.track_ids, ref.categories,
+            np.concatenate([st.trajs for st in aligned], axis=1),
+            np.concatenate([st.probs for st in aligned], axis=1) / len(aligned),
+            Provenance(dataset=ref.provenance.dataset, split=ref.provenance.split,
+                       predictor="pooled", config_hash="pooled"))
+        budget = pooled.num_modes
+        scored = score_store(pooled, self._ground_truth(ref), k=budget, groups=(),
+                             protocol=self.protocol(ref.provenance.split))
+        return float(scored["metrics"][f"min_fde_k{budget}"])
 
 
 @dataclass
@@ -190,8 +233,10 @@ def knob_markdown(cells: Sequence[KnobCell], metrics: Sequence[str], floor: dict
         "scored; a cell is the mean ± population std over those subsets. One member is the "
         "model alone (its 6 modes re-sorted by probability), so the first line is the members' "
         "mean. `k-means++` starts from greedy weighted k-means++ with a fixed seed; `reference "
-        "init` starts from the modes of the subset's lowest seed (the reference code's "
-        "choice). " + (f"Constant-velocity floor: {floor_text}." if floor_text else ""), "",
+        "init` starts from the 6 modes of the subset's member with the lowest brier-minFDE6 on "
+        "this split (the reference spec's choice, section 8; picking on the evaluated split "
+        "flatters it slightly). "
+        + (f"Constant-velocity floor: {floor_text}." if floor_text else ""), "",
         tabulate(lines, headers=headers, tablefmt="github", disable_numparse=True),
     ])
 
@@ -239,9 +284,10 @@ def _stds(value: float | None) -> str:
 
 
 def seed_noise_markdown(noise: Sequence[SeedNoise], seeds: Sequence[int],
+                        pooled_min_fde: float | None = None,
                         headline: Sequence[str] = ("brier_min_fde_k6", "min_fde_k6")) -> str:
     """The verdict on the `headline` metrics and the per-seed numbers of every metric as a
-    Markdown section."""
+    Markdown section; `pooled_min_fde`: `EnsembleScorer.pooled_oracle` of the members."""
     from tabulate import tabulate
 
     from trajbench.experiments.tables import metric_label
@@ -258,9 +304,13 @@ def seed_noise_markdown(noise: Sequence[SeedNoise], seeds: Sequence[int],
         verdicts.append(f"{metric_label(n.metric)}: the ensemble {word} the members' mean"
                         f"{best} ({n.ensemble:.3f} against {n.mean:.3f} ± {n.std:.3f}, "
                         f"{_stds(n.gain_in_stds)} member stds)")
+    pooled = "" if pooled_min_fde is None else (
+        f" The best of all {len(seeds)} x 6 pooled candidates has minFDE {pooled_min_fde:.3f} "
+        f"(an oracle over {6 * len(seeds)} modes, not a 6-mode forecast): what the members "
+        f"hold before K-means merges them into 6.")
     return "\n".join(["## Ensemble gain against seed noise", "",
-                      "**" + "; ".join(verdicts) + ".** Every metric, per seed (lower is "
-                      "better for all):", "",
+                      "**" + "; ".join(verdicts) + ".**" + pooled + " Every metric, per seed "
+                      "(lower is better for all):", "",
                       tabulate(rows, headers=headers, tablefmt="github",
                                disable_numparse=True)])
 

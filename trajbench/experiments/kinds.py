@@ -145,8 +145,10 @@ class EnsembleKind(TableKind):
         members = {m: [float(j.metrics().metrics[m]) for j in done]  # type: ignore[union-attr]
                    for m in ctx.spec.metrics}
         noise = [study.SeedNoise(m, members[m], float(ensemble[m])) for m in ctx.spec.metrics]
-        result.sections.append(study.seed_noise_markdown(noise, [j.seed for j in done]))
+        pooled = scorer.pooled_oracle(done)
+        result.sections.append(study.seed_noise_markdown(noise, [j.seed for j in done], pooled))
         result.extra["seed_noise"] = [n.to_dict() for n in noise]
+        result.extra["pooled_candidates_min_fde"] = pooled
         floor_row = next((r for r in result.rows if r.predictor == "constant_velocity"), None)
         floor: dict[str, float] = {m: v for m in headline
                  if floor_row is not None and (v := floor_row.mean(m)) is not None}

@@ -146,7 +146,7 @@ class EnsembleKnobs:
 
     ``member_counts``: ensembles of every subset of that many seeds (1 = each member alone);
     ``inits``: K-means initialisations (`trajbench.ensemble`: ``kmeans++`` with ``seed``,
-    ``reference`` = the modes of the subset's lowest seed)."""
+    ``reference`` = the modes of the subset's member with the lowest brier-minFDE6)."""
 
     member_counts: tuple[int, ...] = (1, 2, 3, 5)
     inits: tuple[str, ...] = ("kmeans++", "reference")
