@@ -392,7 +392,8 @@ def knob_plot(cells: Sequence[KnobCell], metrics: Sequence[str], floor: dict[str
 
     if not cells:
         return None
-    fig = new_figure(4.2 * len(metrics), 3.6)
+    fig = new_figure(4.4 * len(metrics), 3.8)
+    fig.set_layout_engine("constrained")  # room for the axis labels and the title
     axes = fig.subplots(1, len(metrics), squeeze=False)[0]
     for ax, m in zip(axes, metrics, strict=True):
         for init, marker in zip(dict.fromkeys(c.init for c in cells), "os", strict=False):
