@@ -118,6 +118,7 @@ def _check_hard_samples_table(result, data, text: str) -> None:
             else:  # a row's own hardest k scenes have the largest mean of any k of its scenes
                 assert cell["own_ranking"] >= cell["ranked_by"] - 1e-12
     assert "## The same subsets ranked by each row's own errors" in text
+    assert data["subset_sizes"] == {f"top{p}pct": 1 for p in range(1, 6)}  # ceil(k % of 4)
 
 
 def test_reproduce_resumes_after_kill(workdir, tmp_path):

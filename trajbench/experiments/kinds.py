@@ -237,7 +237,12 @@ class HardSamplesKind(TableKind):
             lines.append(cells)
             data[row.label] = entry
         headers = ["row"] + [f"top {p:g}%: own / {ctx.spec.rank_by}" for p in ctx.spec.percents]
+        sizes = ", ".join(f"top {p:g} % = {len(by_ranker[p])}" for p in ctx.spec.percents)
+        result.extra["subset_sizes"] = {f"top{p:g}pct": len(by_ranker[p])
+                                        for p in ctx.spec.percents}
         result.sections.append("\n".join([
+            f"**Subset sizes** (scenes, of {len(ids)}): {sizes}. Small subsets make these means "
+            f"noisy; with one seed per row the differences between rows are not significant.", "",
             "## The same subsets ranked by each row's own errors", "",
             f"Each cell: mean minFDE6 over the row's own hardest k % of scenes (ranked by its own "
             f"per-scene minFDE6, first seed) / over the {ctx.spec.rank_by} ranking used above. "
