@@ -241,8 +241,9 @@ class HardSamplesKind(TableKind):
         result.extra["subset_sizes"] = {f"top{p:g}pct": len(by_ranker[p])
                                         for p in ctx.spec.percents}
         result.sections.append("\n".join([
-            f"**Subset sizes** (scenes, of {len(ids)}): {sizes}. Small subsets make these means "
-            f"noisy; with one seed per row the differences between rows are not significant.", "",
+            f"**Subset sizes** (scenes, of {len(ids)}): {sizes}. Small subsets and one seed per "
+            f"row make these means noisy: read differences between rows as indicative only.",
+            "",
             "## The same subsets ranked by each row's own errors", "",
             f"Each cell: mean minFDE6 over the row's own hardest k % of scenes (ranked by its own "
             f"per-scene minFDE6, first seed) / over the {ctx.spec.rank_by} ranking used above. "
