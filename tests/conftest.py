@@ -70,3 +70,17 @@ def av2_gt(av2_root):
                                      progress=False)
     assert failures == []
     return gt
+
+
+#: the longest test files, started first: under ``-n 2 --dist loadfile`` a long file collected
+#: last (the guide runs for ~3 minutes) would otherwise run alone on one worker at the end
+LONGEST_FIRST = ("tests/test_guide.py", "tests/experiments/test_reproduce.py")
+
+
+def pytest_collection_modifyitems(session, config, items) -> None:
+    """Move the `LONGEST_FIRST` files to the front (stable: every other order is kept)."""
+    def rank(item) -> int:
+        path = item.nodeid.split("::")[0]
+        return LONGEST_FIRST.index(path) if path in LONGEST_FIRST else len(LONGEST_FIRST)
+
+    items.sort(key=rank)
