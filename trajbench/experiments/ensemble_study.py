@@ -342,7 +342,7 @@ def submission_check(scorer: EnsembleScorer, jobs: Sequence[Job], split: str,
                                scorer.source.options, progress=False)
     truth = scorer._ground_truth(store)
     protocol = scorer.protocol(split)
-    direct = float(score_store(store, truth, protocol=protocol)["metrics"][metric])
+    direct = float(scorer.score(jobs)["metrics"][metric])  # the cached score of that store
     read_back = float(score_store(back, truth, protocol=protocol)["metrics"][metric])
     refusal = None
     try:

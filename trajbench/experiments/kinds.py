@@ -142,8 +142,8 @@ class EnsembleKind(TableKind):
         ensemble = scorer.score(done, "kmeans++", seed)["metrics"]
         headline: list[str] = [m for m in ("brier_min_fde_k6", "min_fde_k6")
                                if m in ctx.spec.metrics]
-        members = {m: [float(j.metrics().metrics[m]) for j in done]  # type: ignore[union-attr]
-                   for m in ctx.spec.metrics}
+        per_job = _all_metrics(done)  # each metrics.json read once
+        members = {m: [float(x.metrics[m]) for x in per_job] for m in ctx.spec.metrics}
         noise = [study.SeedNoise(m, members[m], float(ensemble[m])) for m in ctx.spec.metrics]
         pooled = scorer.pooled_oracle(done)
         result.sections.append(study.seed_noise_markdown(noise, [j.seed for j in done], pooled))
@@ -190,16 +190,12 @@ class HardSamplesKind(TableKind):
         return f"ranks scenes by {spec.rank_by}"
 
     def fill(self, ctx: AggregateContext, row: Row, result: RowResult, done: list[Job]) -> None:
-        from trajbench.metrics.hardest import hardest_subsets
 
-        assert ctx.spec.rank_by is not None  # check() guarantees it
-        selectors = _all_metrics(ctx.finished(ctx.spec.row(ctx.spec.rank_by)))
-        if not selectors:
+        ranked = _ranking_subsets(ctx)
+        if ranked is None:
             result.status = f"pending (needs the {ctx.spec.rank_by} runs to rank scenes)"
             return
-        ids = np.sort(selectors[0].per_scenario("min_fde_k6")[0])
-        ranking = np.mean([m.aligned(ids) for m in selectors], axis=0)
-        subsets = hardest_subsets(ranking, ids.tolist(), ctx.spec.percents)
+        ids, subsets = ranked
         for metrics in _all_metrics(done):
             values = metrics.aligned(ids)
             result.values.setdefault("min_fde_k6", []).append(float(values.mean()))
@@ -214,13 +210,10 @@ class HardSamplesKind(TableKind):
 
         from trajbench.metrics.hardest import hardest_subsets
 
-        assert ctx.spec.rank_by is not None
-        selectors = _all_metrics(ctx.finished(ctx.spec.row(ctx.spec.rank_by)))
-        if not selectors:
+        ranked = _ranking_subsets(ctx)
+        if ranked is None:
             return []
-        ids = np.sort(selectors[0].per_scenario("min_fde_k6")[0])
-        ranking = np.mean([m.aligned(ids) for m in selectors], axis=0)
-        by_ranker = hardest_subsets(ranking, ids.tolist(), ctx.spec.percents)
+        ids, by_ranker = ranked
         lines, data = [], {}
         for row in ctx.spec.rows:
             mine = _all_metrics(ctx.finished(row))
@@ -268,6 +261,20 @@ class EfficiencyKind(TableKind):
         latency = latency_ms(model, ctx.source, ctx.workdir)
         if latency is not None:
             result.values["latency_b1_ms"] = [latency]
+
+
+def _ranking_subsets(ctx: AggregateContext) -> tuple[np.ndarray, dict[float, Any]] | None:
+    """``(scenario ids [S] sorted, {percent: indices of the hardest scenes}`` by the ``rank_by``
+    row's per-scene minFDE6 (mean over its seeds); None while that row has no finished run."""
+    from trajbench.metrics.hardest import hardest_subsets
+
+    assert ctx.spec.rank_by is not None  # HardSamplesKind.check() guarantees it
+    selectors = _all_metrics(ctx.finished(ctx.spec.row(ctx.spec.rank_by)))
+    if not selectors:
+        return None
+    ids = np.sort(selectors[0].per_scenario("min_fde_k6")[0])
+    ranking = np.mean([m.aligned(ids) for m in selectors], axis=0)
+    return ids, hardest_subsets(ranking, ids.tolist(), ctx.spec.percents)
 
 
 KINDS: dict[str, TableKind] = {k.name: k for k in (RowsKind(), EnsembleKind(),
