@@ -1,4 +1,10 @@
-"""Argoverse 2 motion-forecasting adapter, reading files with the ``av2`` package's own loaders.
+"""Argoverse 2 motion-forecasting adapter: a columnar reader by default, av2's loaders on request.
+
+Two readers give the same `Scene` (tested on every real AV2 sample: equal arrays, equal features
+and cache items): ``reader="fast"`` (default, `trajbench.datasets.av2_columnar`: pyarrow and
+orjson straight into arrays, vectorised centerlines) and ``reader="av2"`` (``--option
+reader=av2``: av2's ``load_argoverse_scenario_parquet`` and ``ArgoverseStaticMap.from_json``,
+the reference the fast path is tested against).
 
 Layout: ``ROOT/<split>/<scenario_id>/scenario_<scenario_id>.parquet`` with
 ``log_map_archive_<scenario_id>.json`` beside it. Train/val scenarios have 110 steps (50 observed
@@ -15,9 +21,9 @@ from __future__ import annotations
 import importlib.metadata
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
-import pyarrow.parquet as pq
 from av2.datasets.motion_forecasting.data_schema import ArgoverseScenario
 from av2.datasets.motion_forecasting.scenario_serialization import (
     load_argoverse_scenario_parquet,
@@ -25,6 +31,8 @@ from av2.datasets.motion_forecasting.scenario_serialization import (
 from av2.map.map_api import ArgoverseStaticMap
 
 from trajbench.adapter import DatasetAdapter
+from trajbench.datasets import av2_columnar
+from trajbench.datasets.av2_columnar import check_object_types, open_parquet
 from trajbench.registry import DATASETS
 from trajbench.scene import (
     DrivableArea,
@@ -46,9 +54,19 @@ FUTURE_STEPS = 60
 TEST_SPLITS = ("test",)
 
 
+Reader = Literal["fast", "av2"]
+READERS = ("fast", "av2")
+
+
 @dataclass(frozen=True)
 class Av2Config:
-    """Argoverse 2 adapter options (none yet: the format fixes everything)."""
+    """Argoverse 2 adapter options.
+
+    ``reader``: ``"fast"`` (the columnar reader, default) or ``"av2"`` (av2's own loaders, the
+    reference; slower). Both give the same scenes; the cache keeps them apart all the same.
+    """
+
+    reader: Reader = "fast"
 
 
 class Av2Adapter(DatasetAdapter):
@@ -58,8 +76,17 @@ class Av2Adapter(DatasetAdapter):
     observed_steps = OBSERVED_STEPS
     future_steps = FUTURE_STEPS
 
+    def __init__(self, reader: Reader = "fast") -> None:
+        if reader not in READERS:
+            raise ValueError(f"reader must be one of {', '.join(READERS)}, got {reader!r}")
+        self.reader = reader
+
+    def fingerprint_modules(self) -> tuple:
+        return (av2_columnar,)
+
     def fingerprint(self) -> str:
-        return f"{super().fingerprint()}:av2={importlib.metadata.version('av2')}"
+        return (f"{super().fingerprint()}:av2={importlib.metadata.version('av2')}"
+                f":reader={self.reader}")
 
     def scenario_files(self, root: Path, split: str) -> list[Path]:
         folder = Path(root) / split
@@ -89,6 +116,8 @@ class Av2Adapter(DatasetAdapter):
             raise SceneError(path, "scenario parquet file does not exist")
         if not map_path.is_file():
             raise SceneError(path, f"missing map archive {map_path.name} beside the scenario")
+        if self.reader == "fast":
+            return load_columnar(path, map_path, split)
         check_parquet(path)
         try:
             scenario = load_argoverse_scenario_parquet(path)
@@ -103,34 +132,64 @@ class Av2Adapter(DatasetAdapter):
         return scenario_to_scene(scenario, static_map, split, source=path)
 
 
-REQUIRED_COLUMNS = (
-    "observed", "track_id", "object_type", "object_category", "timestep", "position_x",
-    "position_y", "heading", "velocity_x", "velocity_y", "scenario_id", "start_timestamp",
-    "end_timestamp", "num_timestamps", "focal_track_id", "city",
-)
-OBJECT_TYPES = frozenset(t.value for t in ObjectType)
-
-
 def check_parquet(path: Path) -> None:
     """Fail early, naming the problem, on files av2's loader would reject obscurely.
 
     Reads only the footer and the ``object_type`` column: unreadable file, missing columns, no
-    rows, unknown object types.
+    rows, unknown object types (the same checks and words as the fast reader's).
     """
-    try:
-        parquet = pq.ParquetFile(path)
-    except Exception as exc:  # pyarrow raises a zoo of errors on damaged files
-        raise SceneError(path, f"unreadable parquet ({type(exc).__name__}: {exc})") from exc
-    columns = set(parquet.schema_arrow.names)
-    missing = [c for c in REQUIRED_COLUMNS if c not in columns]
-    if missing:
-        raise SceneError(path, f"parquet lacks a required column: {', '.join(missing)}")
-    if parquet.metadata.num_rows == 0:
-        raise SceneError(path, "missing focal track: the scenario has no rows")
-    types = set(parquet.read(columns=["object_type"]).column(0).unique().to_pylist())
-    unknown = sorted(str(t) for t in types - OBJECT_TYPES)
-    if unknown:
-        raise SceneError(path, f"unknown object type(s) {', '.join(map(repr, unknown))}")
+    parquet = open_parquet(path)
+    check_object_types(path, parquet.read(columns=["object_type"]).column(0).unique().to_pylist())
+
+
+def grid_steps(num_timestamps: int, split: str, source: Path | str) -> int:
+    """Steps a scene keeps: 50 on test splits, else all 110 (`SceneError` for another count)."""
+    if split in TEST_SPLITS:
+        return OBSERVED_STEPS
+    if num_timestamps != OBSERVED_STEPS + FUTURE_STEPS:
+        raise SceneError(source, f"{num_timestamps} timestamps, expected 110 for split {split!r}")
+    return num_timestamps
+
+
+def build_scene(
+    scenario_id: str,
+    city: str,
+    timestamps_ns: np.ndarray,
+    tracks: Tracks,
+    scene_map: SceneMap,
+    split: str,
+    source: Path | str,
+) -> Scene:
+    """The validated `Scene` from either reader's parts (``timestamps_ns`` already cut)."""
+    if not scene_map.lanes:
+        raise SceneError(source, "map archive has no lane segments")
+    meta = SceneMetadata(
+        dataset="av2",
+        split=split,
+        scenario_id=scenario_id,
+        city=city,
+        observed_steps=OBSERVED_STEPS,
+        future_steps=len(timestamps_ns) - OBSERVED_STEPS,
+        map_available=True,
+        source=str(source),
+    )
+    timestamps = timestamps_ns.astype(np.float64) * 1e-9
+    return Scene(meta=meta, tracks=tracks, map=scene_map, timestamps=timestamps)
+
+
+def load_columnar(path: Path, map_path: Path, split: str) -> Scene:
+    """The fast reader: `trajbench.datasets.av2_columnar` for the parquet and the map.
+
+    Errors come in the av2 path's order: the parquet's, the map's, then the tracks'.
+    """
+    columns = av2_columnar.read_scenario(path)
+    content = av2_columnar.read_map(map_path)
+    num_steps = grid_steps(len(columns.timestamps_ns), split, path)
+    tracks = av2_columnar.scenario_tracks(columns, num_steps, path)
+    scene_map = SceneMap(lanes=content.lanes, drivable_areas=content.drivable_areas,
+                         crossings=content.crossings)
+    return build_scene(columns.scenario_id, columns.city, columns.timestamps_ns[:num_steps],
+                       tracks, scene_map, split, path)
 
 
 def scenario_to_scene(
@@ -140,16 +199,10 @@ def scenario_to_scene(
     source: Path | str = "",
 ) -> Scene:
     """Convert av2's objects to a validated `Scene`; test splits keep the 50 observed steps."""
-    is_test = split in TEST_SPLITS
-    num_steps = OBSERVED_STEPS if is_test else len(scenario.timestamps_ns)
-    if not is_test and num_steps != OBSERVED_STEPS + FUTURE_STEPS:
-        raise SceneError(source, f"{num_steps} timestamps, expected 110 for split {split!r}")
+    num_steps = grid_steps(len(scenario.timestamps_ns), split, source)
     tracks = _tracks(scenario, num_steps, source)
-    lanes = _lanes(static_map, source)
-    if not lanes:
-        raise SceneError(source, "map archive has no lane segments")
     scene_map = SceneMap(
-        lanes=lanes,
+        lanes=_lanes(static_map, source),
         drivable_areas=tuple(
             DrivableArea(int(da.id), da.xyz[:, :2].astype(np.float64))
             for da in static_map.vector_drivable_areas.values()
@@ -159,18 +212,8 @@ def scenario_to_scene(
             for pc in static_map.vector_pedestrian_crossings.values()
         ),
     )
-    meta = SceneMetadata(
-        dataset="av2",
-        split=split,
-        scenario_id=scenario.scenario_id,
-        city=scenario.city_name,
-        observed_steps=OBSERVED_STEPS,
-        future_steps=num_steps - OBSERVED_STEPS,
-        map_available=True,
-        source=str(source),
-    )
-    timestamps = scenario.timestamps_ns[:num_steps].astype(np.float64) * 1e-9
-    return Scene(meta=meta, tracks=tracks, map=scene_map, timestamps=timestamps)
+    return build_scene(scenario.scenario_id, scenario.city_name,
+                       scenario.timestamps_ns[:num_steps], tracks, scene_map, split, source)
 
 
 def _tracks(scenario: ArgoverseScenario, num_steps: int, source: Path | str) -> Tracks:
@@ -238,5 +281,5 @@ def _lanes(static_map: ArgoverseStaticMap, source: Path | str) -> tuple[LaneSegm
 
 @DATASETS.register("av2", config=Av2Config)
 def av2_adapter(config: Av2Config) -> Av2Adapter:
-    """Argoverse 2 motion forecasting (scenario parquet + map JSON, via the av2 package)."""
-    return Av2Adapter()
+    """Argoverse 2 motion forecasting (scenario parquet + map JSON; ``reader``: fast or av2)."""
+    return Av2Adapter(reader=config.reader)

@@ -78,7 +78,7 @@ def test_adapter_option_of_the_wrong_type(option_root, tmp_path, capsys):
 def test_adapter_option_the_dataset_does_not_take(option_root, tmp_path, capsys):
     _fails(["preprocess", "--dataset", "av2", "--root", str(option_root), "--split", "val",
             "--out", str(tmp_path / "c"), "--option", "map_radius=100", "--no-progress"],
-           capsys, "dataset av2 (Av2Config): --option map_radius: unknown key; it takes none")
+           capsys, "dataset av2 (Av2Config): --option map_radius: unknown key; valid keys: reader")
 
 
 def test_a_malformed_pair(option_root, tmp_path, capsys):
