@@ -9,12 +9,17 @@ The cache stores the one-hop ``lane_graph/suc`` and ``left`` / ``right``; `dilat
 
 * ``lane_graph/suc_{i}``: ``v`` is reached from ``u`` by exactly ``2**i`` successor hops
   (``i = 0 .. scales - 1``; LaneGCN's dilations). One hop is: the next node in the segment; the
-  first node of the next segment of the same lane; the first node of the first segment of a
-  successor lane (from the map's successor lists and, symmetrically, predecessor lists).
+  first node of the next segment of the same lane; from the lane's last node, the first node of
+  segment 0 of a successor lane (none if that segment was dropped; from the map's successor
+  lists and, symmetrically, predecessor lists).
 * ``lane_graph/pre_{i}``: the same with predecessor hops (the transpose of ``suc_{i}``).
 * ``lane_graph/left`` / ``lane_graph/right``: ``v`` is the nearest node of ``u``'s left / right
   neighbour lane, kept when it is closer than ``neighbor_max_distance`` and its heading differs by
   less than ``neighbor_max_angle``.
+
+Both are whole-scene array operations (all candidate node pairs at once, flattened, for the
+neighbours; no Python loop over segments). They give bit-identical edges, in the same order, to
+the per-lane code kept as the reference in ``tests/features/test_lane_graph_reference.py``.
 """
 
 from __future__ import annotations
@@ -38,50 +43,99 @@ def node_positions(lane_arrays: dict[str, np.ndarray]) -> tuple[np.ndarray, np.n
     return ctrs.reshape(-1, 2), vecs.reshape(-1, 2)
 
 
+def _ranges(first: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    """Concatenated ``arange(first[i], first[i] + lengths[i])`` over ``i`` (int64 ``[sum]``)."""
+    offsets = np.cumsum(lengths) - lengths
+    return np.repeat(first - offsets, lengths) + np.arange(int(lengths.sum()))
+
+
+def _lane_runs(
+    lane_index: np.ndarray, num_lanes: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Segments grouped by parent lane: ``order [S]`` (segment indices by lane, then by index;
+    the identity for the non-decreasing `lane_index` of `lane_primitives`) and ``start``,
+    ``count [L']`` int64 (each lane's run in `order`; ``L' >= num_lanes``; 0: no segments)."""
+    order = np.argsort(lane_index, kind="stable")
+    count = np.bincount(lane_index, minlength=num_lanes).astype(np.int64)
+    return order, np.cumsum(count) - count, count
+
+
 def _successor_edges(lanes: tuple[LaneSegment, ...], lane_index: np.ndarray,
                      segment: np.ndarray, n: int) -> np.ndarray:
+    """Unsorted one-hop successor edges ``[E, 2]`` int64 (`build_lane_graph` sorts them).
+
+    In order: within segments; last node -> first node of the next segment of the same lane;
+    last node of the last segment of lane ``a`` -> first node of segment 0 of lane ``b`` for the
+    distinct map links ``(a, b)`` (successor and predecessor lists; lanes by position in `lanes`,
+    the last one of a repeated id) in sorted order.
+    """
     s = len(lane_index)
     base = np.arange(s) * n
     within = np.stack([(base[:, None] + np.arange(n - 1)).ravel(),
                        (base[:, None] + np.arange(1, n)).ravel()], -1)
     same_lane = lane_index[1:] == lane_index[:-1]
     chain = np.stack([base[:-1][same_lane] + n - 1, base[1:][same_lane]], -1)
-    first_seg: dict[int, int] = {}
-    last_seg: dict[int, int] = {}
-    for idx, (lane, seg) in enumerate(zip(lane_index.tolist(), segment.tolist(), strict=True)):
-        if seg == 0:
-            first_seg[lane] = idx
-        last_seg[lane] = idx
+    order, start, count = _lane_runs(lane_index, len(lanes))
+    num = len(count)
+    # per lane (-1: none): its last segment, and its last segment numbered 0
+    last_seg = np.full(num, -1, dtype=np.int64)
+    has = count > 0
+    last_seg[has] = order[(start + count - 1)[has]]
+    zero = np.flatnonzero(segment == 0)[::-1]
+    zero_lanes, at = np.unique(lane_index[zero], return_index=True)
+    first_seg = np.full(num, -1, dtype=np.int64)
+    first_seg[zero_lanes] = zero[at]
     pos = {lane.id: i for i, lane in enumerate(lanes)}
-    pairs: set[tuple[int, int]] = set()
-    for i, lane in enumerate(lanes):
-        pairs.update((i, pos[j]) for j in lane.successors if j in pos)
-        pairs.update((pos[j], i) for j in lane.predecessors if j in pos)
-    links = [(last_seg[a] * n + n - 1, first_seg[b] * n) for a, b in sorted(pairs)
-             if a in last_seg and b in first_seg]
-    across = np.array(links, dtype=np.int64).reshape(-1, 2)
+    links = [i * num + pos[j] for i, lane in enumerate(lanes) for j in lane.successors
+             if j in pos]
+    links += [pos[j] * num + i for i, lane in enumerate(lanes) for j in lane.predecessors
+              if j in pos]
+    pairs = np.unique(np.array(links, dtype=np.int64))  # sorted (a, b) as a * num + b
+    a, b = pairs // num, pairs % num
+    ok = (last_seg[a] >= 0) & (first_seg[b] >= 0)
+    across = np.stack([last_seg[a[ok]] * n + n - 1, first_seg[b[ok]] * n], -1)
     return np.concatenate([within, chain.reshape(-1, 2), across])
 
 
-def _neighbour_edges(lanes, lane_index, ctrs, vecs, n, side: str, config) -> np.ndarray:
+def _neighbour_edges(lanes: tuple[LaneSegment, ...], lane_index: np.ndarray, ctrs: np.ndarray,
+                     vecs: np.ndarray, n: int, side: str, config: FeatureConfig) -> np.ndarray:
+    """``lane_graph/{side}`` edges ``[E, 2]`` int64, by source lane, then source node.
+
+    Every node ``u`` of a lane whose `side` neighbour lane has nodes is paired with that lane's
+    nearest node ``v`` (node centres `ctrs` ``[N, 2]``; the first on ties); the edge is kept
+    when the distance is below ``neighbor_max_distance`` and the headings (`vecs` ``[N, 2]``)
+    have cosine above ``cos(neighbor_max_angle)``. All (node, candidate) pairs of the scene are
+    measured at once, flattened.
+    """
     pos = {lane.id: i for i, lane in enumerate(lanes)}
-    nodes_of_lane: dict[int, np.ndarray] = {}
-    for lane in np.unique(lane_index):
-        segs = np.flatnonzero(lane_index == lane)
-        nodes_of_lane[int(lane)] = (segs[:, None] * n + np.arange(n)).ravel()
-    edges = []
-    for lane, src in nodes_of_lane.items():
-        nb = getattr(lanes[lane], f"{side}_neighbor")
-        dst = nodes_of_lane.get(pos.get(nb, -1)) if nb is not None else None
-        if dst is None:
-            continue
-        d = np.linalg.norm(ctrs[src][:, None] - ctrs[dst][None], axis=-1)
-        nearest = d.argmin(axis=1)
-        cos = (vecs[src] * vecs[dst[nearest]]).sum(-1)
-        ok = (d[np.arange(len(src)), nearest] < config.neighbor_max_distance) & (
-            cos > np.cos(config.neighbor_max_angle))
-        edges.append(np.stack([src[ok], dst[nearest[ok]]], -1))
-    return np.concatenate(edges) if edges else np.zeros((0, 2), dtype=np.int64)
+    ids = [getattr(lane, f"{side}_neighbor") for lane in lanes]
+    nb = np.array([-1 if j is None else pos.get(j, -1) for j in ids], dtype=np.int64)
+    order, start, count = _lane_runs(lane_index, len(lanes))
+    nodes = (order[:, None] * n + np.arange(n)).ravel()  # node ids grouped by lane
+    start, count = start * n, count * n  # each lane's run in `nodes`
+    src_lane = np.flatnonzero(count[:len(lanes)] > 0)
+    src_lane = src_lane[nb[src_lane] >= 0]
+    src_lane = src_lane[count[nb[src_lane]] > 0]
+    if not len(src_lane):
+        return np.zeros((0, 2), dtype=np.int64)
+    dst_lane = nb[src_lane]
+    # one row per source node (its place in `nodes`), one pair per (row, candidate node)
+    src = _ranges(start[src_lane], count[src_lane])
+    width = np.repeat(count[dst_lane], count[src_lane])  # candidates per row (>= 1)
+    cand = _ranges(np.repeat(start[dst_lane], count[src_lane]), width)
+    x, y = ctrs[nodes, 0], ctrs[nodes, 1]
+    dx = np.repeat(x[src], width) - x[cand]
+    dy = np.repeat(y[src], width) - y[cand]
+    d = np.sqrt(dx * dx + dy * dy)  # == np.linalg.norm(.., axis=-1) of the [.., 2] differences
+    first = np.cumsum(width) - width
+    best = np.minimum.reduceat(d, first)
+    # the first candidate at the row minimum (a NaN row finds none, and fails the distance test)
+    hit = np.where(d == np.repeat(best, width), np.arange(len(d)), len(d))
+    close = np.flatnonzero(best < config.neighbor_max_distance)
+    u, v = nodes[src[close]], nodes[cand[np.minimum.reduceat(hit, first)[close]]]
+    cos = vecs[u, 0] * vecs[v, 0] + vecs[u, 1] * vecs[v, 1]
+    keep = cos > np.cos(config.neighbor_max_angle)
+    return np.stack([u[keep], v[keep]], -1)
 
 
 def build_lane_graph(
