@@ -268,11 +268,30 @@ def _polyline_points(polylines: list[list[dict[str, float]]]) -> tuple[np.ndarra
     return np.array(flat, dtype=np.float64).reshape(-1, 3), starts
 
 
-def read_map(path: Path) -> MapContent:
-    """Read an AV2 map archive; centerlines as av2 computes them (see `midpoint_centerlines`).
+@dataclass(frozen=True)
+class MapArrays:
+    """A parsed map archive: the entries (av2's dict semantics) and their points as arrays.
 
-    Raises `SceneError` naming `path` when the file is not a readable map archive.
+    ``points [P, 3]`` holds every lane's left then right boundary one after the other (polyline
+    ``2 i`` / ``2 i + 1`` of lane ``i`` at ``starts[k] : starts[k + 1]``); ``area_points`` and
+    ``edge_points`` the drivable-area polygons and the crossings' two edges, likewise.
     """
+
+    lanes: list[dict[str, Any]]
+    lane_types: list[LaneType]
+    marks: list[tuple[LaneMarkType, LaneMarkType]]
+    points: np.ndarray
+    starts: np.ndarray
+    areas: list[dict[str, Any]]
+    area_points: np.ndarray
+    area_starts: np.ndarray
+    crossings: list[dict[str, Any]]
+    edge_points: np.ndarray
+    edge_starts: np.ndarray
+
+
+def parse_map(path: Path) -> MapArrays:
+    """Parse an AV2 map archive into `MapArrays` (`SceneError` naming `path` if unreadable)."""
     try:
         data = parse_json(Path(path).read_bytes())
         lanes = _by_id(data["lane_segments"])
@@ -282,47 +301,58 @@ def read_map(path: Path) -> MapContent:
                  for side in ("left_lane_boundary", "right_lane_boundary")]
         points, starts = _polyline_points(sides)
         area_points, area_starts = _polyline_points([a["area_boundary"] for a in areas])
-        edges = [c[edge] for c in crossings for edge in ("edge1", "edge2")]
-        edge_points, edge_starts = _polyline_points(edges)
+        edge_points, edge_starts = _polyline_points(
+            [c[edge] for c in crossings for edge in ("edge1", "edge2")])
         if any(not area["area_boundary"] for area in areas):
             # av2 closes each polygon with its first vertex, which an empty one lacks
             raise IndexError("list index out of range")
         lane_types = [LaneType(lane["lane_type"]) for lane in lanes]
         marks = [(LaneMarkType(lane["left_lane_mark_type"]),
                   LaneMarkType(lane["right_lane_mark_type"])) for lane in lanes]
-    except SceneError:
-        raise
     except Exception as exc:
         raise SceneError(path, f"unreadable map archive ({type(exc).__name__}: {exc})") from exc
+    return MapArrays(lanes, lane_types, marks, points, starts, areas, area_points, area_starts,
+                     crossings, edge_points, edge_starts)
 
-    lefts = [points[starts[2 * i] : starts[2 * i + 1]] for i in range(len(lanes))]
-    rights = [points[starts[2 * i + 1] : starts[2 * i + 2]] for i in range(len(lanes))]
-    centerlines = midpoint_centerlines(points, starts)
+
+def map_content(arrays: MapArrays, centerlines: list[np.ndarray]) -> MapContent:
+    """The `Scene` map objects from `parse_map`'s arrays and `midpoint_centerlines`' output."""
+    points, starts = arrays.points, arrays.starts
     lane_segments = tuple(
         LaneSegment(
             id=int(lane["id"]),
             centerline=centerlines[i],
-            lane_type=lane_types[i],
+            lane_type=arrays.lane_types[i],
             is_intersection=bool(lane["is_intersection"]),
-            left_boundary=lefts[i][:, :2],
-            right_boundary=rights[i][:, :2],
+            left_boundary=points[starts[2 * i] : starts[2 * i + 1], :2],
+            right_boundary=points[starts[2 * i + 1] : starts[2 * i + 2], :2],
             left_neighbor=lane["left_neighbor_id"],
             right_neighbor=lane["right_neighbor_id"],
             predecessors=tuple(lane["predecessors"]),
             successors=tuple(lane["successors"]),
-            left_mark=marks[i][0],
-            right_mark=marks[i][1],
+            left_mark=arrays.marks[i][0],
+            right_mark=arrays.marks[i][1],
         )
-        for i, lane in enumerate(lanes)
+        for i, lane in enumerate(arrays.lanes)
     )
     drivable = []
-    for i, area in enumerate(areas):
-        polygon = area_points[area_starts[i] : area_starts[i + 1], :2]
+    for i, area in enumerate(arrays.areas):
+        polygon = arrays.area_points[arrays.area_starts[i] : arrays.area_starts[i + 1], :2]
         drivable.append(DrivableArea(int(area["id"]), np.concatenate([polygon, polygon[:1]])))
-    edge = [edge_points[edge_starts[j] : edge_starts[j + 1], :2] for j in range(len(edges))]
-    cross = tuple(PedestrianCrossing(int(c["id"]), edge[2 * i], edge[2 * i + 1])
-                  for i, c in enumerate(crossings))
+    e, es = arrays.edge_points, arrays.edge_starts
+    cross = tuple(PedestrianCrossing(int(c["id"]), e[es[2 * i] : es[2 * i + 1], :2],
+                                     e[es[2 * i + 1] : es[2 * i + 2], :2])
+                  for i, c in enumerate(arrays.crossings))
     return MapContent(lanes=lane_segments, drivable_areas=tuple(drivable), crossings=cross)
+
+
+def read_map(path: Path) -> MapContent:
+    """Read an AV2 map archive: `parse_map`, `midpoint_centerlines`, `map_content`.
+
+    Raises `SceneError` naming `path` when the file is not a readable map archive.
+    """
+    arrays = parse_map(path)
+    return map_content(arrays, midpoint_centerlines(arrays.points, arrays.starts))
 
 
 # -------------------------------------------------------------------------------- centerlines

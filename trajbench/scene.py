@@ -291,17 +291,33 @@ def _validate(scene: Scene) -> int:
                 f"(first missing step {missing[0]}); it must cover the whole window"
             )
 
-    for lane in scene.map.lanes:
-        cl = lane.centerline
-        if cl.ndim != 2 or cl.shape[1] != 2 or len(cl) < 2:
-            fail(f"lane {lane.id} centerline has shape {cl.shape}, expected [P>=2, 2]")
-        for name in ("centerline", "left_boundary", "right_boundary"):
-            arr = getattr(lane, name)
-            if arr is not None and not np.all(np.isfinite(arr)):
-                fail(f"lane {lane.id} {name} contains NaN or inf")
+    if not _lanes_are_valid(scene.map.lanes):  # one vectorised check; the loop names the lane
+        for lane in scene.map.lanes:
+            cl = lane.centerline
+            if cl.ndim != 2 or cl.shape[1] != 2 or len(cl) < 2:
+                fail(f"lane {lane.id} centerline has shape {cl.shape}, expected [P>=2, 2]")
+            for name in ("centerline", "left_boundary", "right_boundary"):
+                arr = getattr(lane, name)
+                if arr is not None and not np.all(np.isfinite(arr)):
+                    fail(f"lane {lane.id} {name} contains NaN or inf")
     if meta.map_available and not scene.map.lanes:
         fail("map_available is True but the map has no lane segments")
     return int(focal[0])
+
+
+def _lanes_are_valid(lanes: tuple[LaneSegment, ...]) -> bool:
+    """Every centerline ``[P >= 2, 2]`` and every lane array finite (one numpy call)."""
+    parts = []
+    for lane in lanes:
+        cl = lane.centerline
+        if cl.ndim != 2 or cl.shape[1] != 2 or len(cl) < 2:
+            return False
+        parts.append(cl)
+        parts.extend(a for a in (lane.left_boundary, lane.right_boundary) if a is not None)
+    try:
+        return not parts or bool(np.isfinite(np.concatenate(parts)).all())
+    except ValueError:  # a boundary that is not [M, 2]: let the per-lane loop decide
+        return False
 
 
 def _check_finite(values: np.ndarray, valid: np.ndarray, ids: tuple[str, ...], what: str, fail):
