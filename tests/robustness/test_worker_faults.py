@@ -11,6 +11,7 @@ shards.
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import signal
 import subprocess
@@ -165,9 +166,10 @@ def test_preprocess_workers_die_with_a_killed_parent(worker_root, worker_referen
 def test_two_runs_write_byte_identical_shards(worker_root, worker_reference, tmp_path):
     """A second run in a fresh interpreter (2 workers) against the serial in-process run: the
     safetensors header (metadata table included) is written in a fixed order."""
+    from safetensors import safe_open
     from safetensors.numpy import load_file
 
-    from trajbench.data.cache import ShardReader
+    from trajbench.data.cache import FORMAT, ShardReader
 
     subprocess.run([sys.executable, "-m", "trajbench", *_cli(worker_root, tmp_path)], cwd=REPO,
                    check=True, capture_output=True)
@@ -180,6 +182,9 @@ def test_two_runs_write_byte_identical_shards(worker_root, worker_reference, tmp
     standard, ours = load_file(str(shard)), ShardReader(shard)
     assert standard.keys() == ours._tensors.keys()  # still a valid safetensors file
     assert all(np.array_equal(standard[k], ours._tensors[k]) for k in standard)
+    with safe_open(str(shard), "np") as f:  # and its metadata table too
+        assert f.metadata()["format"] == FORMAT
+        assert json.loads(f.metadata()["files"]) == [m["source"] for m in ours.metas]
 
 
 _LOADER_SCRIPT = """

@@ -12,30 +12,76 @@ feature config and the source code of the modules that shape the features, so a 
 of them starts a new cache rather than mixing old and new scenes; ``inputs`` hashes the list of
 scenario files and the shard size.
 
-A shard holds up to ``shard_size`` consecutive scenario files: for every feature key ``k`` the
-scenes' arrays concatenated along axis 0 (``a/k``) and their lengths (``n/k``); its JSON
-metadata lists the input files, the scenes' string metadata and the files that failed with the
-reason. Shards are written to a temporary name and renamed, so a killed run
-leaves only complete shards, and a re-run skips every shard whose input files match. A shard's
-bytes depend only on its content (`save_safetensors`: canonical header), so two runs over the
-same files give byte-identical shards.
+A shard (format ``trajbench-cache/2``) holds up to ``shard_size`` consecutive scenario files as a
+plain safetensors file with three uint8/int64 tensors:
+
+* ``scenes/blob`` uint8: one zstd frame per scene, concatenated; scene ``i`` is
+  ``blob[offsets[i]:offsets[i + 1]]``;
+* ``scenes/offsets`` int64 ``[n + 1]``;
+* ``scenes/meta`` uint8: the scenes' metadata dicts (a JSON list, zstd-compressed), decoded once
+  when a `ShardReader` opens;
+
+and in the safetensors ``__metadata__`` table: ``format``, ``codec`` (``zstd-3``), ``files``
+(the input files, for resuming), ``failures`` (the files that failed, with the reason) and
+``schemas``: for every key, in the order of the scene's dict (the order `build_primitives`
+made), its dtype, its number of dimensions and its transform. All scenes of a shard normally
+share one schema; a scene whose keys, dtypes or ranks differ gets its own entry (``schemas`` is a
+list and each frame names its entry).
+
+One scene's frame decompresses to: int64 ``[schema index, every key's shape...]``, then every
+key's transformed bytes in schema order. The transform depends only on the dtype and rank:
+
+* float arrays of rank >= 2: an integer delta along axis 1 (on the unsigned-integer view of the
+  same width: ``u[:, j] - u[:, j - 1]`` with wrap-around; tracks and polylines vary slowly along
+  that axis), then a byte shuffle (the bytes regrouped by byte position,
+  ``u.view(uint8).reshape(-1, itemsize).T``: the sign/exponent bytes of all values end up
+  together);
+* other float arrays: the byte shuffle alone;
+* integers of 2 bytes or more: the same integer delta along axis 0 (sorted edge lists, segment
+  indices), then the byte shuffle;
+* 1-byte integers and bools (categories, flags, masks): stored as they are.
+
+Reading does only exact operations: decompress, unshuffle, the inverse delta (a wrap-around
+cumulative sum on the same unsigned view) and reshape; no float arithmetic, so every scene reads
+back bit for bit (NaN payloads and -0.0 included) on every machine. Each frame carries zstd's
+content checksum: a corrupt scene raises rather than reading back wrong. A shard of another
+format (``trajbench-cache/1``, before the codec) is refused with one line that names the file
+and says to re-run ``trajbench preprocess``.
+
+Why zstd (level 3): on the 19 real AV2 val scenes (AMD EPYC) the arrays take ~70 KB per scene
+raw; with these transforms zstd-3 stores ~38.5 KB per scene, encoding a scene in ~0.3 ms and
+decompressing it in well under 0.1 ms (a whole `ShardReader.read` with the inverse transforms:
+~0.3 ms, against ~2 ms for a dataset item's assembly); zlib-6 stores ~1 KB less but encodes 4x
+and decodes 5x slower. A whole shard costs ~39 KB per real AV2 scene (header and compressed
+metadata included; ``trajbench-cache/1`` took ~72 KiB); `stored_bytes_per_key` breaks it down.
+
+Shards are written to a temporary name and renamed, so a killed run leaves only complete
+shards, and a re-run skips every shard whose input files match. A shard's bytes depend only on
+its content (`save_safetensors`: canonical header; zstd is deterministic for a given zstd
+library version), so two runs over the same files give byte-identical shards.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import math
+import threading
 import warnings
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import zstandard
 
 import trajbench
 from trajbench.features.config import FeatureConfig
 from trajbench.io import durable_replace, stable_digest, temp_path
 
-FORMAT = "trajbench-cache/1"
+FORMAT = "trajbench-cache/2"
+#: zstd compression level of the scene frames and the metadata
+ZSTD_LEVEL = 3
+CODEC = f"zstd-{ZSTD_LEVEL}"
 #: modules whose source defines the cached bytes (part of the cache version)
 VERSIONED_MODULES = (
     "trajbench/scene.py",
@@ -80,19 +126,23 @@ def write_shard(
     failures: list[dict[str, str]],
 ) -> None:
     """Write one shard atomically (temp file + rename). ``scenes`` are (meta, arrays) pairs."""
-    tensors: dict[str, np.ndarray] = {}
-    if scenes:
-        for key in scenes[0][1]:
-            parts = [np.asarray(arrays[key]) for _, arrays in scenes]
-            if parts[0].ndim == 0 or key.startswith("scene/"):
-                parts = [p[None] for p in parts]
-            tensors[f"a/{key}"] = np.ascontiguousarray(np.concatenate(parts, axis=0))
-            tensors[f"n/{key}"] = np.array([len(p) for p in parts], dtype=np.int64)
+    schemas: list[list[list[Any]]] = []
+    cctx = _compressor()
+    frames = [_encode_scene(arrays, schemas, cctx) for _, arrays in scenes]
+    offsets = np.zeros(len(frames) + 1, dtype=np.int64)
+    offsets[1:] = np.cumsum([len(f) for f in frames])
+    metas = json.dumps([meta for meta, _ in scenes]).encode()
+    tensors: dict[str, np.ndarray] = {
+        "scenes/blob": np.frombuffer(b"".join(frames), dtype=np.uint8),
+        "scenes/offsets": offsets,
+        "scenes/meta": np.frombuffer(cctx.compress(metas), dtype=np.uint8),
+    }
     metadata = {
         "format": FORMAT,
+        "codec": CODEC,
         "files": json.dumps(files),
-        "scenes": json.dumps([meta for meta, _ in scenes]),
         "failures": json.dumps(failures),
+        "schemas": json.dumps(schemas, separators=(",", ":")),
     }
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = temp_path(path)
@@ -103,6 +153,101 @@ def write_shard(
 _DTYPES = {"F64": np.float64, "F32": np.float32, "F16": np.float16, "I64": np.int64,
            "I32": np.int32, "I16": np.int16, "I8": np.int8, "U8": np.uint8, "BOOL": np.bool_}
 _DTYPE_CODES = {np.dtype(t): code for code, t in _DTYPES.items()}
+
+
+#: the unsigned-integer view of each item size (deltas and shuffles work on it)
+_UINTS: dict[int, np.dtype] = {n: np.dtype(f"<u{n}") for n in (1, 2, 4, 8)}
+#: transform name -> (axis of the integer delta or None, byte shuffle)
+_TRANSFORMS: dict[str, tuple[int | None, bool]] = {
+    "raw": (None, False),
+    "shuffle": (None, True),
+    "delta0+shuffle": (0, True),
+    "delta1+shuffle": (1, True),
+}
+_local = threading.local()
+
+
+def _transform_for(dtype: np.dtype, ndim: int) -> str:
+    """The transform of an array of `dtype` and rank `ndim` (module docstring)."""
+    if dtype.itemsize == 1:
+        return "raw"
+    if dtype.kind == "f":
+        return "delta1+shuffle" if ndim >= 2 else "shuffle"
+    return "delta0+shuffle" if ndim >= 1 else "shuffle"
+
+
+def _compressor() -> zstandard.ZstdCompressor:
+    """A new compressor (one per shard written: compressors are not thread-safe)."""
+    return zstandard.ZstdCompressor(level=ZSTD_LEVEL, write_checksum=True,
+                                    write_content_size=True)
+
+
+def _decompress(data: Any) -> bytes:
+    """Decompress one zstd frame with this thread's decompressor."""
+    dctx = getattr(_local, "dctx", None)
+    if dctx is None:
+        dctx = _local.dctx = zstandard.ZstdDecompressor()
+    return dctx.decompress(data)
+
+
+def _forward(arr: np.ndarray, transform: str) -> bytes:
+    """The stored bytes of the C-contiguous little-endian `arr` under `transform` (exact)."""
+    axis, shuffle = _TRANSFORMS[transform]
+    if not shuffle:
+        return arr.tobytes()
+    u = arr.reshape(-1).view(_UINTS[arr.itemsize]).reshape(arr.shape)
+    if axis is not None and arr.shape[axis] > 1:
+        hi = [slice(None)] * arr.ndim
+        lo = [slice(None)] * arr.ndim
+        hi[axis], lo[axis] = slice(1, None), slice(None, -1)
+        delta = u.copy()
+        delta[tuple(hi)] -= u[tuple(lo)]  # unsigned: wraps around, exact
+        u = delta
+    return u.reshape(-1).view(np.uint8).reshape(-1, arr.itemsize).T.tobytes()
+
+
+def _unshuffle(chunk: np.ndarray, itemsize: int) -> np.ndarray:
+    """``[n, itemsize]`` uint8 from the byte planes ``chunk`` (``[itemsize, n]`` flattened)."""
+    planes = chunk.reshape(itemsize, -1)
+    if planes.shape[1] < 256:
+        return planes.T.copy()
+    out = np.empty((planes.shape[1], itemsize), dtype=np.uint8)
+    for k in range(itemsize):  # one plane at a time: ~4x faster than the transposed copy
+        out[:, k] = planes[k]
+    return out
+
+
+def _inverse(chunk: np.ndarray, dtype: np.dtype, shape: list[int], transform: str) -> np.ndarray:
+    """The array that `_forward` turned into the uint8 `chunk` (a new, writable array)."""
+    axis, shuffle = _TRANSFORMS[transform]
+    if not shuffle:
+        return chunk.copy().view(dtype).reshape(shape)
+    u = _unshuffle(chunk, dtype.itemsize).view(_UINTS[dtype.itemsize]).reshape(shape)
+    if axis is not None and shape[axis] > 1:
+        np.cumsum(u, axis=axis, dtype=u.dtype, out=u)  # unsigned: wraps around, exact
+    return u.view(dtype)
+
+
+def _encode_scene(arrays: dict[str, np.ndarray], schemas: list[list[list[Any]]],
+                  cctx: zstandard.ZstdCompressor) -> bytes:
+    """One scene's zstd frame; its schema is looked up in (or appended to) `schemas`."""
+    schema: list[list[Any]] = []
+    shapes: list[int] = []
+    chunks: list[bytes] = []
+    for key, value in arrays.items():
+        arr = np.asarray(value)
+        dtype = arr.dtype.newbyteorder("<") if arr.dtype.byteorder == ">" else arr.dtype
+        if dtype not in _DTYPE_CODES:
+            raise TypeError(f"{key}: dtype {arr.dtype} cannot be stored in a shard")
+        arr = np.asarray(arr, dtype=dtype, order="C")  # (ascontiguousarray makes 0-d 1-d)
+        transform = _transform_for(arr.dtype, arr.ndim)
+        schema.append([str(key), _DTYPE_CODES[arr.dtype], arr.ndim, transform])
+        shapes.extend(arr.shape)
+        chunks.append(_forward(arr, transform))
+    if schema not in schemas:
+        schemas.append(schema)
+    head = np.array([schemas.index(schema), *shapes], dtype="<i8")
+    return cctx.compress(head.tobytes() + b"".join(chunks))
 
 
 def save_safetensors(tensors: dict[str, np.ndarray], path: Path,
@@ -148,22 +293,52 @@ def _read_header(path: Path) -> dict[str, Any]:
     return header
 
 
+def _format_error(path: Path, found: Any) -> str:
+    """The one-line error for a shard of another format (`found`: its ``format`` entry)."""
+    what = f"a {found} shard (an older trajbench)" if found else "not a trajbench shard"
+    return (f"{path}: {what}; this trajbench reads {FORMAT} shards only: re-run "
+            "`trajbench preprocess` to rebuild the cache")
+
+
 def read_shard_metadata(path: Path) -> dict[str, Any] | None:
-    """Decoded JSON metadata of a shard, or None if it is missing, partial or unreadable."""
+    """``{"files", "scenes", "failures"}`` of a shard (the input files, the scenes' metadata
+    dicts, the failed files with their reason), or None if it is missing, partial, unreadable or
+    of another format."""
     try:
-        raw = _read_header(path).get("__metadata__") or {}
-    except (OSError, ValueError):
+        header = _read_header(path)
+        raw = header.get("__metadata__") or {}
+        if raw.get("format") != FORMAT:
+            return None
+        lo, hi = header["scenes/meta"]["data_offsets"]
+        with open(path, "rb") as f:
+            f.seek(header["__data_start__"] + lo)
+            scenes = json.loads(_decompress(f.read(hi - lo)))
+        return {"files": json.loads(raw["files"]), "scenes": scenes,
+                "failures": json.loads(raw["failures"])}
+    except (OSError, ValueError, KeyError, TypeError, zstandard.ZstdError):
         return None
-    if raw.get("format") != FORMAT:
-        return None
-    return {k: json.loads(v) for k, v in raw.items() if k != "format"}
+
+
+class _Entry:
+    """One key of a schema: name, dtype, rank, transform."""
+
+    __slots__ = ("key", "dtype", "ndim", "transform")
+
+    def __init__(self, key: str, code: str, ndim: int, transform: str) -> None:
+        axis = _TRANSFORMS[transform][0] if transform in _TRANSFORMS else None
+        if code not in _DTYPES or transform not in _TRANSFORMS or ndim < 0 or \
+                (axis is not None and axis >= ndim):
+            raise ValueError(f"unknown schema entry {[key, code, ndim, transform]}")
+        self.key, self.ndim, self.transform = key, int(ndim), transform
+        self.dtype = np.dtype(_DTYPES[code]).newbyteorder("<")
 
 
 class ShardReader:
-    """Random access to the scenes of one shard: one memory map, zero-copy views per tensor.
+    """Random access to the scenes of one shard: one memory map, one zstd frame per scene.
 
     Reads the safetensors layout directly (8-byte header size, JSON header, raw little-endian
-    data), so opening costs one header parse and each scene costs only slicing.
+    data); opening parses the header and decompresses the scenes' metadata, each `read`
+    decompresses and decodes one scene's frame (module docstring).
     """
 
     def __init__(self, path: Path) -> None:
@@ -171,8 +346,7 @@ class ShardReader:
         header = _read_header(self.path)
         meta = header.pop("__metadata__", {}) or {}
         if meta.get("format") != FORMAT:
-            raise ValueError(f"{path}: not a {FORMAT} shard")
-        self.metas: list[dict[str, Any]] = json.loads(meta["scenes"])
+            raise ValueError(_format_error(self.path, meta.get("format")))
         start = header.pop("__data_start__")
         mm = np.memmap(self.path, dtype=np.uint8, mode="r")
         self._tensors: dict[str, np.ndarray] = {}
@@ -180,21 +354,51 @@ class ShardReader:
             lo, hi = info["data_offsets"]
             raw = mm[start + lo : start + hi]
             self._tensors[name] = raw.view(_DTYPES[info["dtype"]]).reshape(info["shape"])
-        self.offsets = {
-            name[2:]: np.concatenate([[0], np.cumsum(t)])
-            for name, t in self._tensors.items() if name.startswith("n/")
-        }
+        try:
+            self.metas: list[dict[str, Any]] = json.loads(_decompress(self._tensors["scenes/meta"]))
+            self.offsets: list[int] = self._tensors["scenes/offsets"].tolist()
+            self.schemas = [[_Entry(*e) for e in s] for s in json.loads(meta["schemas"])]
+            self._blob = self._tensors["scenes/blob"]
+        except (KeyError, TypeError, ValueError, zstandard.ZstdError) as exc:
+            raise ValueError(f"{self.path}: corrupt shard ({type(exc).__name__}: {exc}); "
+                             "re-run `trajbench preprocess` to rebuild it") from exc
+        if len(self.offsets) != len(self.metas) + 1 or self.offsets[-1] != len(self._blob):
+            raise ValueError(f"{self.path}: corrupt shard (scene table and data disagree); "
+                             "re-run `trajbench preprocess` to rebuild it")
 
     def __len__(self) -> int:
         return len(self.metas)
 
-    def read(self, i: int) -> dict[str, np.ndarray]:
-        """Writable copies of scene `i`'s arrays (``scene/*`` lose their length-1 axis)."""
-        out = {}
-        for key, off in self.offsets.items():
-            arr = self._tensors[f"a/{key}"][int(off[i]) : int(off[i + 1])]
-            out[key] = np.array(arr[0] if key.startswith("scene/") else arr)
+    def _chunks(self, i: int) -> list[tuple[_Entry, list[int], np.ndarray]]:
+        """(schema entry, shape, stored bytes) of every key of scene `i`, in schema order."""
+        if not 0 <= i < len(self):
+            raise IndexError(f"scene {i} out of range for a shard of {len(self)} scenes")
+        raw = _decompress(self._blob[self.offsets[i] : self.offsets[i + 1]])
+        buf = np.frombuffer(raw, dtype=np.uint8)
+        sid = int.from_bytes(raw[:8], "little")
+        if len(raw) < 8 or sid >= len(self.schemas):
+            raise ValueError(f"{self.path}: scene {i} is corrupt (schema {sid})")
+        schema = self.schemas[sid]
+        rank = sum(e.ndim for e in schema)
+        if len(raw) < 8 * (1 + rank):
+            raise ValueError(f"{self.path}: scene {i} is corrupt (shapes cut short)")
+        dims = np.frombuffer(raw, dtype="<i8", count=1 + rank).tolist()[1:]
+        pos, out = 8 * (1 + rank), []
+        for entry in schema:
+            shape, dims = dims[: entry.ndim], dims[entry.ndim :]
+            nbytes = math.prod(shape) * entry.dtype.itemsize
+            if min(shape, default=0) < 0 or pos + nbytes > len(raw):
+                raise ValueError(f"{self.path}: scene {i} is corrupt ({entry.key} {shape})")
+            out.append((entry, shape, buf[pos : pos + nbytes]))
+            pos += nbytes
+        if pos != len(raw):
+            raise ValueError(f"{self.path}: scene {i} is corrupt ({len(raw) - pos} bytes left)")
         return out
+
+    def read(self, i: int) -> dict[str, np.ndarray]:
+        """Writable copies of scene `i`'s arrays, bit for bit as written, in the written order."""
+        return {e.key: _inverse(chunk, e.dtype, shape, e.transform)
+                for e, shape, chunk in self._chunks(i)}
 
 
 class FeatureCache:
@@ -249,3 +453,27 @@ class FeatureCache:
     @property
     def failures(self) -> list[dict[str, str]]:
         return self.index["failures"]
+
+
+def stored_bytes_per_key(cache_dir: str | Path) -> dict[str, dict[str, float]]:
+    """Bytes per scene of every feature key of a cache, raw and (estimated) compressed.
+
+    ``{key: {"raw": ..., "compressed": ...}}`` in the key order of the first scene, each the
+    mean over the cache's scenes (a scene without the key counts 0). ``raw`` is the array's
+    ``nbytes`` as read; ``compressed`` is an estimate: the key's transformed bytes compressed
+    alone (zstd, `ZSTD_LEVEL`, a frame of their own), whereas the shard compresses each scene's
+    keys together in one frame (so each estimate includes ~10-15 bytes of frame header and
+    checksum, and no key gets the context of the others). The exact total is the shard files' size
+    divided by the scene count; it also holds the frames' shape headers and the metadata.
+    """
+    cache = FeatureCache(cache_dir)
+    cctx = _compressor()
+    sums: dict[str, list[int]] = {}
+    for i in range(len(cache)):
+        shard, j = cache.locate(i)
+        for entry, _, chunk in cache._reader(shard)._chunks(j):
+            acc = sums.setdefault(entry.key, [0, 0])
+            acc[0] += chunk.nbytes
+            acc[1] += len(cctx.compress(chunk.tobytes()))
+    n = max(len(cache), 1)
+    return {k: {"raw": raw / n, "compressed": packed / n} for k, (raw, packed) in sums.items()}
