@@ -67,6 +67,20 @@ REQUIRED_COLUMNS = (
 READ_COLUMNS = tuple(c for c in REQUIRED_COLUMNS if c != "observed")
 OBJECT_TYPES = frozenset(t.value for t in ObjectType)
 CATEGORIES = frozenset(int(c) for c in TrackCategory)
+_LANE_TYPES = {t.value: t for t in LaneType}
+_MARKS = {m.value: m for m in LaneMarkType}
+
+
+def _lane_type(value: Any) -> LaneType:
+    """``LaneType(value)`` by a dict lookup (the enum call, and its error, where that misses)."""
+    found = _LANE_TYPES.get(value) if isinstance(value, str) else None
+    return found if found is not None else LaneType(value)
+
+
+def _mark(value: Any) -> LaneMarkType:
+    """``LaneMarkType(value)`` by a dict lookup (the enum call, and its error, on a miss)."""
+    found = _MARKS.get(value) if isinstance(value, str) else None
+    return found if found is not None else LaneMarkType(value)
 
 
 def open_parquet(path: Path) -> pq.ParquetFile:
@@ -306,9 +320,9 @@ def parse_map(path: Path) -> MapArrays:
         if any(not area["area_boundary"] for area in areas):
             # av2 closes each polygon with its first vertex, which an empty one lacks
             raise IndexError("list index out of range")
-        lane_types = [LaneType(lane["lane_type"]) for lane in lanes]
-        marks = [(LaneMarkType(lane["left_lane_mark_type"]),
-                  LaneMarkType(lane["right_lane_mark_type"])) for lane in lanes]
+        lane_types = [_lane_type(lane["lane_type"]) for lane in lanes]
+        marks = [(_mark(lane["left_lane_mark_type"]), _mark(lane["right_lane_mark_type"]))
+                 for lane in lanes]
     except Exception as exc:
         raise SceneError(path, f"unreadable map archive ({type(exc).__name__}: {exc})") from exc
     return MapArrays(lanes, lane_types, marks, points, starts, areas, area_points, area_starts,
