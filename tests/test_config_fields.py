@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -65,5 +66,9 @@ def test_the_registry_checks_before_building():
         PREDICTORS.get("dgfnet").build(tau="abc")
     assert PREDICTORS.get("dgfnet").build(tau=3).config.tau == 3.0  # int for a float: converted
     with pytest.raises(ConfigValueError, match="dataset av2 .*--option map_radius: unknown key; "
-                                               "it takes none"):
+                                               "valid keys: reader"):
         build_adapter("av2", {"map_radius": 10})
+    with pytest.raises(ConfigValueError, match=re.escape(
+            "dataset av2 (Av2Config): --option reader='pandas': expected 'fast' | 'av2'")):
+        build_adapter("av2", {"reader": "pandas"})
+    assert build_adapter("av2", {"reader": "av2"}).reader == "av2"
