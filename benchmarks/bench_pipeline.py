@@ -70,10 +70,11 @@ from trajbench.scene import SceneMap
 
 STAGES = ("parquet", "map", "centerlines", "scene", "features", "write")
 STAGE_NOTES = {
-    "parquet": "av2: check + load_argoverse_scenario_parquet; fast: read_scenario + tracks",
+    "parquet": "av2: check + load_argoverse_scenario_parquet; fast: read_scenario",
     "map": "av2: ArgoverseStaticMap.from_json; fast: parse_map (orjson, arrays)",
     "centerlines": "av2: get_lane_segment_centerline per lane; fast: midpoint_centerlines",
-    "scene": "av2: scenario_to_scene minus its centerlines; fast: map objects + Scene",
+    "scene": "tracks onto the grid, map objects, Scene (av2: scenario_to_scene, centerlines "
+             "looked up)",
     "features": "build_primitives (the same code on both paths)",
     "write": "one shard of all scenes: v1 raw layout / v2 compressed, per scene",
 }
@@ -108,28 +109,30 @@ def av2_stages(split: str, path: Path, config: FeatureConfig) -> tuple[dict[str,
     t1 = time.perf_counter()
     static_map = ArgoverseStaticMap.from_json(map_path(path))
     t2 = time.perf_counter()
-    for lane_id in static_map.vector_lane_segments:
-        static_map.get_lane_segment_centerline(lane_id)
+    centerlines = {lane_id: static_map.get_lane_segment_centerline(lane_id)
+                   for lane_id in static_map.vector_lane_segments}
     t3 = time.perf_counter()
-    scene = scenario_to_scene(scenario, static_map, split, path)  # computes centerlines again
+    # the conversion without computing the centerlines a second time: they are looked up
+    static_map.get_lane_segment_centerline = centerlines.__getitem__  # type: ignore[method-assign]
+    scene = scenario_to_scene(scenario, static_map, split, path)
     t4 = time.perf_counter()
     prims = build_primitives(scene, config)
     t5 = time.perf_counter()
-    return {"parquet": t1 - t0, "map": t2 - t1, "centerlines": t3 - t2,
-            "scene": (t4 - t3) - (t3 - t2), "features": t5 - t4}, prims
+    return {"parquet": t1 - t0, "map": t2 - t1, "centerlines": t3 - t2, "scene": t4 - t3,
+            "features": t5 - t4}, prims
 
 
 def fast_stages(split: str, path: Path, config: FeatureConfig) -> tuple[dict[str, float], Any]:
     """Seconds per stage of the fast path for one scene, and its primitives."""
     t0 = time.perf_counter()
     columns = av2_columnar.read_scenario(path)
-    num_steps = grid_steps(len(columns.timestamps_ns), split, path)
-    tracks = av2_columnar.scenario_tracks(columns, num_steps, path)
     t1 = time.perf_counter()
     arrays = av2_columnar.parse_map(map_path(path))
     t2 = time.perf_counter()
     centerlines = av2_columnar.midpoint_centerlines(arrays.points, arrays.starts)
     t3 = time.perf_counter()
+    num_steps = grid_steps(len(columns.timestamps_ns), split, path)
+    tracks = av2_columnar.scenario_tracks(columns, num_steps, path)
     content = av2_columnar.map_content(arrays, centerlines)
     scene = build_scene(columns.scenario_id, columns.city, columns.timestamps_ns[:num_steps],
                         tracks, SceneMap(content.lanes, content.drivable_areas,

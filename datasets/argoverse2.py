@@ -117,19 +117,11 @@ class Av2Adapter(DatasetAdapter):
         if not map_path.is_file():
             raise SceneError(path, f"missing map archive {map_path.name} beside the scenario")
         if self.reader == "fast":
-            return load_columnar(path, map_path, split)
-        check_parquet(path)
-        try:
-            scenario = load_argoverse_scenario_parquet(path)
-        except Exception as exc:  # anything left is malformed content
-            reason = f"invalid scenario content ({type(exc).__name__}: {exc})"
-            raise SceneError(path, reason) from exc
-        try:
-            static_map = ArgoverseStaticMap.from_json(map_path)
-        except Exception as exc:
-            reason = f"unreadable map archive ({type(exc).__name__}: {exc})"
-            raise SceneError(map_path, reason) from exc
-        return scenario_to_scene(scenario, static_map, split, source=path)
+            try:
+                return load_columnar(path, map_path, split)
+            except av2_columnar.OutsideFastPath:
+                pass  # a file outside the official schema: av2's loaders read it, as below
+        return load_with_av2(path, map_path, split)
 
 
 def check_parquet(path: Path) -> None:
@@ -177,13 +169,47 @@ def build_scene(
     return Scene(meta=meta, tracks=tracks, map=scene_map, timestamps=timestamps)
 
 
+def load_with_av2(path: Path, map_path: Path, split: str) -> Scene:
+    """The reference reader: av2's loaders, then `scenario_to_scene`.
+
+    Every failure is a `SceneError` naming the file: av2's errors wrapped, and so are errors of
+    the conversion on content av2 loads but cannot use (e.g. a null timestep, an empty lane
+    boundary).
+    """
+    check_parquet(path)
+    try:
+        scenario = load_argoverse_scenario_parquet(path)
+    except Exception as exc:  # anything left is malformed content
+        reason = f"invalid scenario content ({type(exc).__name__}: {exc})"
+        raise SceneError(path, reason) from exc
+    try:
+        static_map = ArgoverseStaticMap.from_json(map_path)
+    except Exception as exc:
+        reason = f"unreadable map archive ({type(exc).__name__}: {exc})"
+        raise SceneError(map_path, reason) from exc
+    try:
+        return scenario_to_scene(scenario, static_map, split, source=path)
+    except SceneError:
+        raise
+    except Exception as exc:
+        reason = f"invalid scenario content ({type(exc).__name__}: {exc})"
+        raise SceneError(path, reason) from exc
+
+
 def load_columnar(path: Path, map_path: Path, split: str) -> Scene:
     """The fast reader: `trajbench.datasets.av2_columnar` for the parquet and the map.
 
-    Errors come in the av2 path's order: the parquet's, the map's, then the tracks'.
+    Raises `av2_columnar.OutsideFastPath` for a file it does not take (the adapter then uses
+    `load_with_av2`), and otherwise the av2 path's errors in the av2 path's order: the
+    parquet's, the map's, then the tracks'.
     """
     columns = av2_columnar.read_scenario(path)
-    content = av2_columnar.read_map(map_path)
+    arrays = av2_columnar.parse_map(map_path)
+    try:
+        centerlines = av2_columnar.midpoint_centerlines(arrays.points, arrays.starts)
+    except Exception as exc:  # av2's own function failed on a degenerate lane: let av2 decide
+        raise av2_columnar.OutsideFastPath(f"centerlines: {type(exc).__name__}") from exc
+    content = av2_columnar.map_content(arrays, centerlines)
     num_steps = grid_steps(len(columns.timestamps_ns), split, path)
     tracks = av2_columnar.scenario_tracks(columns, num_steps, path)
     scene_map = SceneMap(lanes=content.lanes, drivable_areas=content.drivable_areas,

@@ -6,28 +6,33 @@ It produces exactly what av2's own loaders (``load_argoverse_scenario_parquet``,
 conversion produce, without building one Python object per object state or map point:
 
 * **Scenario.** ``pyarrow`` reads the needed columns into arrays; tracks are the groups of
-  ``track_id`` sorted by id (as pandas' ``groupby`` orders them; null ids are dropped, as
-  ``groupby`` drops them), each group's rows in file order; a track's object type and category
-  are those of its first row; the scenario id, focal id, city and the timestamp grid
-  (``np.linspace(start, end, num)``) come from the first row. Rows are scattered onto the
-  ``[N, T]`` grid in one assignment (a repeated timestep keeps the later row, as the per-track
-  assignment of the av2 path does).
-* **Map.** ``orjson`` parses the JSON (2.2x faster than ``json`` on the real map archives; a
-  file orjson rejects, such as one with ``NaN`` literals, is parsed again with ``json``, which
-  is what av2 uses, so the two paths accept the same files; see `parse_json`); lanes, drivable
-  areas and crossings keep av2's dictionary semantics (file order, the last entry of a repeated
-  id wins, at the first entry's place); drivable-area polygons are closed by repeating their
-  first vertex, as av2 does.
+  ``track_id`` sorted by id (as pandas' ``groupby`` orders them), each group's rows in file
+  order; a track's object type and category are those of its first row; the scenario id, focal
+  id, city and the timestamp grid (``np.linspace(start, end, num)``) come from the first row.
+  Rows are scattered onto the ``[N, T]`` grid in one assignment (a repeated timestep keeps the
+  later row, as the per-track assignment of the av2 path does).
+* **Map.** ``orjson`` parses the JSON (2.2x faster than ``json`` on the real map archives, the
+  same values); lanes, drivable areas and crossings in file order; drivable-area polygons are
+  closed by repeating their first vertex, as av2 does.
 * **Centerlines.** av2's midpoint line of the two 3-D boundaries, each resampled to 10 points
-  by chordal arc length (``interp_arc``), computed for all boundaries of one point count at once:
-  the same floating-point operations in the same order (row-wise norms, pairwise sums, cumulative
-  sums), so the result is equal bit for bit. Degenerate boundaries (one point, zero or
-  non-finite length) go through av2's own ``compute_midpoint_line``, so they give what av2
-  gives, warnings and errors included.
+  by chordal arc length (``interp_arc``), computed for all boundaries at once: the same
+  floating-point operations in the same order (row-wise norms, pairwise sums per point count,
+  cumulative sums), so the result is equal bit for bit (tested on numpy 2.4). Degenerate
+  boundaries (one point, zero or non-finite length) go through av2's own
+  ``compute_midpoint_line``, so they give what av2 gives (a NaN from a zero-length chord inside
+  a usable boundary comes out the same, without numpy's RuntimeWarning).
 
-Errors name the file and the reason in the same words as the av2 path for the cases of the
-robustness suite (unreadable parquet, missing columns, no rows, unknown object types, missing
-focal track, NaN positions, no lanes).
+The fast path takes the AV2 schema as the official files hold it. Anything else raises
+`OutsideFastPath`, and the adapter reads that file with av2's loaders instead, so that odd files
+behave exactly as on the av2 path (values, dtypes, errors): a column of another type (e.g.
+categorical or integer track ids, string coordinates), a null in a used column, a pandas index
+other than the default range, an invalid category in a track's first row, a negative
+``num_timestamps``, an unreadable data page; a map archive that orjson refuses (NaN literals),
+that lacks a field, repeats an id, has an empty polyline, a coordinate that is not a number or a
+whole map of integer coordinates, an id or link that is not an integer, no
+``pedestrian_crossings`` entry, an unknown lane or mark type. One difference is left: a single
+polyline of integer-only coordinates in a map of floats is float64 here and int64 on the av2
+path (the same values).
 """
 
 from __future__ import annotations
@@ -36,6 +41,7 @@ import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from types import NoneType
 from typing import Any
 
 import numpy as np
@@ -67,20 +73,51 @@ REQUIRED_COLUMNS = (
 READ_COLUMNS = tuple(c for c in REQUIRED_COLUMNS if c != "observed")
 OBJECT_TYPES = frozenset(t.value for t in ObjectType)
 CATEGORIES = frozenset(int(c) for c in TrackCategory)
+#: arrow types the fast path reads for each column (others go to av2's loaders)
+_STRING, _INTEGER, _FLOAT = "string", "integer", "float"
+COLUMN_KINDS = {
+    "track_id": _STRING, "object_type": _STRING, "object_category": _INTEGER,
+    "timestep": _INTEGER, "position_x": _FLOAT, "position_y": _FLOAT, "heading": _FLOAT,
+    "velocity_x": _FLOAT, "velocity_y": _FLOAT, "scenario_id": _STRING,
+    "start_timestamp": _FLOAT + "|" + _INTEGER, "end_timestamp": _FLOAT + "|" + _INTEGER,
+    "num_timestamps": _INTEGER, "focal_track_id": _STRING, "city": _STRING,
+}
 _LANE_TYPES = {t.value: t for t in LaneType}
 _MARKS = {m.value: m for m in LaneMarkType}
 
 
-def _lane_type(value: Any) -> LaneType:
-    """``LaneType(value)`` by a dict lookup (the enum call, and its error, where that misses)."""
-    found = _LANE_TYPES.get(value) if isinstance(value, str) else None
-    return found if found is not None else LaneType(value)
+class OutsideFastPath(Exception):
+    """A file the columnar reader does not take (see the module docstring); av2's loaders read it.
+
+    Never reaches a user: `trajbench.datasets.argoverse2.load_columnar` catches it.
+    """
 
 
-def _mark(value: Any) -> LaneMarkType:
-    """``LaneMarkType(value)`` by a dict lookup (the enum call, and its error, on a miss)."""
-    found = _MARKS.get(value) if isinstance(value, str) else None
-    return found if found is not None else LaneMarkType(value)
+def _kind(arrow_type: pa.DataType) -> str:
+    if pa.types.is_string(arrow_type) or pa.types.is_large_string(arrow_type):
+        return _STRING
+    if pa.types.is_integer(arrow_type):
+        return _INTEGER
+    if pa.types.is_floating(arrow_type):
+        return _FLOAT
+    return str(arrow_type)
+
+
+def check_fast_schema(parquet: pq.ParquetFile) -> None:
+    """`OutsideFastPath` unless every used column has the official type and pandas' index (if the
+    file records one) is the default range, so that row 0 is what av2's ``df[col][0]`` reads."""
+    schema = parquet.schema_arrow
+    for name, kinds in COLUMN_KINDS.items():
+        kind = _kind(schema.field(name).type)
+        if kind not in kinds.split("|"):
+            raise OutsideFastPath(f"column {name} is {schema.field(name).type}")
+    pandas_meta = (schema.metadata or {}).get(b"pandas")
+    if pandas_meta is not None:
+        index = json.loads(pandas_meta).get("index_columns", [])
+        default = [{"kind": "range", "name": None, "start": 0, "step": 1}]
+        if index and [{k: i.get(k) for k in ("kind", "name", "start", "step")}
+                      if isinstance(i, dict) else i for i in index] != default:
+            raise OutsideFastPath(f"pandas index {index}")
 
 
 def open_parquet(path: Path) -> pq.ParquetFile:
@@ -112,8 +149,8 @@ def check_object_types(path: Path, object_types: Sequence[Any]) -> None:
 class ScenarioColumns:
     """One scenario file's content: track states ``[R]`` per row and the scenario fields.
 
-    ``group [R]`` is each row's track index in ``track_ids`` order (sorted ids); rows of a null
-    track id are already dropped. ``first_row [N]`` is each track's first row (file order).
+    ``group [R]`` is each row's track index in ``track_ids`` order (sorted ids); ``first_row
+    [N]`` is each track's first row (file order).
     """
 
     scenario_id: str
@@ -139,27 +176,28 @@ def _floats(table: pa.Table, name: str) -> np.ndarray:
 def read_scenario(path: Path) -> ScenarioColumns:
     """Read an AV2 scenario parquet into `ScenarioColumns` (one columnar read, no per-row work).
 
-    Raises `SceneError` naming `path`: unreadable file, missing columns, no rows, unknown object
-    types, a null timestep or an object category that is not a `TrackCategory`.
+    Raises `SceneError` naming `path` for what av2's path rejects first (unreadable file,
+    missing columns, no rows, unknown object types: `open_parquet`, `check_object_types`) and
+    `OutsideFastPath` for a file outside the official schema (module docstring).
     """
     parquet = open_parquet(path)
+    check_fast_schema(parquet)
     try:
         table = parquet.read(columns=list(READ_COLUMNS), use_threads=False)
-    except Exception as exc:
-        raise SceneError(path, f"unreadable parquet ({type(exc).__name__}: {exc})") from exc
+    except Exception as exc:  # a damaged data page: av2's path says what it says
+        raise OutsideFastPath(f"unreadable data ({type(exc).__name__})") from exc
+    if any(column.null_count for column in table.columns):
+        raise OutsideFastPath("null values")
     types = pc.dictionary_encode(table.column("object_type").combine_chunks())
     type_names = types.dictionary.to_pylist()
-    check_object_types(path, type_names + ([None] if types.null_count else []))
+    check_object_types(path, type_names)
 
     ids = pc.dictionary_encode(table.column("track_id").combine_chunks())
-    # pandas' groupby: null ids are dropped, groups come sorted by id
-    keep = np.asarray(ids.indices.is_valid().to_numpy(zero_copy_only=False), dtype=bool)
+    # pandas' groupby: groups sorted by id (code point order = UTF-8 byte order)
     order = np.asarray(pc.array_sort_indices(ids.dictionary).to_numpy(), dtype=np.int64)
     rank = np.empty(len(order), dtype=np.int64)
     rank[order] = np.arange(len(order))
-    codes = np.asarray(ids.indices.fill_null(0).to_numpy(), dtype=np.int64)
-    rows = np.flatnonzero(keep)
-    group = rank[codes[rows]]
+    group = rank[np.asarray(ids.indices.to_numpy(), dtype=np.int64)]
     dictionary = ids.dictionary.to_pylist()
     track_ids = tuple(dictionary[i] for i in order)
     # a track's first row in file order (rows are in file order; stable sort by group)
@@ -167,22 +205,16 @@ def read_scenario(path: Path) -> ScenarioColumns:
     starts = np.searchsorted(group[by_group], np.arange(len(track_ids)))
     first_row = by_group[starts]
 
-    timestep_col = table.column("timestep")
-    if timestep_col.null_count:
-        raise SceneError(path, "invalid scenario content (timestep has null values)")
-    category_col = table.column("object_category")
-    if category_col.null_count:
-        raise SceneError(path, "invalid scenario content (object_category has null values)")
-    categories = np.asarray(category_col.to_numpy(), dtype=np.int64)[rows]
+    categories = np.asarray(table.column("object_category").to_numpy(), dtype=np.int64)
     # av2 reads each track's category from its first row only
-    bad = sorted(set(categories[first_row].tolist()) - CATEGORIES)
-    if bad:
-        raise SceneError(path, f"invalid scenario content ({bad[0]!r} is not a valid "
-                               "TrackCategory)")
+    if set(categories[first_row].tolist()) - CATEGORIES:
+        raise OutsideFastPath("invalid track category")
     first = table.slice(0, 1)
     start = first.column("start_timestamp").to_numpy()[0]
     end = first.column("end_timestamp").to_numpy()[0]
     num = first.column("num_timestamps").to_numpy()[0]
+    if num < 0:
+        raise OutsideFastPath("negative num_timestamps")
     return ScenarioColumns(
         scenario_id=first.column("scenario_id")[0].as_py(),
         focal_track_id=first.column("focal_track_id")[0].as_py(),
@@ -191,13 +223,13 @@ def read_scenario(path: Path) -> ScenarioColumns:
         track_ids=track_ids,
         group=group,
         first_row=first_row,
-        object_type_codes=np.asarray(types.indices.to_numpy(zero_copy_only=False))[rows],
+        object_type_codes=np.asarray(types.indices.to_numpy()),
         object_type_names=tuple(type_names),
         categories=categories,
-        timestep=np.asarray(timestep_col.to_numpy(), dtype=np.int64)[rows],
-        position=np.stack([_floats(table, "position_x"), _floats(table, "position_y")], -1)[rows],
-        heading=_floats(table, "heading")[rows],
-        velocity=np.stack([_floats(table, "velocity_x"), _floats(table, "velocity_y")], -1)[rows],
+        timestep=np.asarray(table.column("timestep").to_numpy(), dtype=np.int64),
+        position=np.stack([_floats(table, "position_x"), _floats(table, "position_y")], -1),
+        heading=_floats(table, "heading"),
+        velocity=np.stack([_floats(table, "velocity_x"), _floats(table, "velocity_y")], -1),
     )
 
 
@@ -254,32 +286,28 @@ class MapContent:
     crossings: tuple[PedestrianCrossing, ...]
 
 
-def parse_json(data: bytes) -> Any:
-    """orjson's parse, or the standard library's where orjson refuses (NaN / Infinity literals).
-
-    Numbers parse to the same values either way (both round decimals correctly), except integers
-    beyond 64 bits, which orjson reads as floats (no AV2 archive holds one; ids are 32-bit).
-    """
-    try:
-        return orjson.loads(data)
-    except orjson.JSONDecodeError:
-        return json.loads(data)
-
-
-def _by_id(entries: Any) -> list[dict[str, Any]]:
-    """av2's ``{e["id"]: e for e in entries.values()}``: file order, the last of an id wins."""
-    table: dict[Any, dict[str, Any]] = {}
-    for entry in entries.values():
-        table[entry["id"]] = entry
-    return list(table.values())
+def _by_id(entries: Any, what: str) -> list[dict[str, Any]]:
+    """The entries in file order; `OutsideFastPath` if ids repeat or are not integers."""
+    values = list(entries.values())
+    ids = [entry["id"] for entry in values]
+    if len(set(ids)) != len(ids) or not set(map(type, ids)) <= {int}:
+        raise OutsideFastPath(f"{what} ids repeat or are not integers")
+    return values
 
 
 def _polyline_points(polylines: list[list[dict[str, float]]]) -> tuple[np.ndarray, np.ndarray]:
-    """All points ``[P, 3]`` of `polylines` (lists of {x, y, z}); where each starts ``[L + 1]``."""
+    """All points ``[P, 3]`` float64 of `polylines` (lists of {x, y, z}); where each starts
+    ``[L + 1]``. `OutsideFastPath` for an empty polyline or coordinates that are not all
+    numbers with at least one float among them (numpy's inference says which)."""
     counts = np.fromiter((len(p) for p in polylines), dtype=np.int64, count=len(polylines))
+    if len(counts) and counts.min() == 0:
+        raise OutsideFastPath("an empty polyline")
     starts = np.concatenate([[0], np.cumsum(counts)])
     flat = [(v["x"], v["y"], v["z"]) for p in polylines for v in p]
-    return np.array(flat, dtype=np.float64).reshape(-1, 3), starts
+    points = np.array(flat) if flat else np.zeros((0, 3))
+    if points.dtype != np.float64:
+        raise OutsideFastPath(f"coordinates of type {points.dtype}")
+    return points.reshape(-1, 3), starts
 
 
 @dataclass(frozen=True)
@@ -294,6 +322,7 @@ class MapArrays:
     lanes: list[dict[str, Any]]
     lane_types: list[LaneType]
     marks: list[tuple[LaneMarkType, LaneMarkType]]
+    intersections: list[bool]
     points: np.ndarray
     starts: np.ndarray
     areas: list[dict[str, Any]]
@@ -305,28 +334,36 @@ class MapArrays:
 
 
 def parse_map(path: Path) -> MapArrays:
-    """Parse an AV2 map archive into `MapArrays` (`SceneError` naming `path` if unreadable)."""
+    """Parse an AV2 map archive into `MapArrays`; `OutsideFastPath` for any archive outside the
+    fast path (module docstring), whatever is wrong with it: av2's loader then says what."""
     try:
-        data = parse_json(Path(path).read_bytes())
-        lanes = _by_id(data["lane_segments"])
-        areas = _by_id(data["drivable_areas"])
-        crossings = _by_id(data.get("pedestrian_crossings", {}))
+        data = orjson.loads(Path(path).read_bytes())
+        if "pedestrian_crossings" not in data:
+            raise OutsideFastPath("no pedestrian_crossings")  # av2 logs an error and goes on
+        lanes = _by_id(data["lane_segments"], "lane")
+        areas = _by_id(data["drivable_areas"], "drivable area")
+        crossings = _by_id(data["pedestrian_crossings"], "crossing")
+        links = [j for lane in lanes for key in ("predecessors", "successors") for j in lane[key]]
+        neighbours = [lane[key] for lane in lanes
+                      for key in ("left_neighbor_id", "right_neighbor_id")]
+        if not (set(map(type, links)) <= {int} and set(map(type, neighbours)) <= {int, NoneType}):
+            raise OutsideFastPath("links that are not integers")
+        intersections = [bool(lane["is_intersection"]) for lane in lanes]
         sides = [lane[side] for lane in lanes
                  for side in ("left_lane_boundary", "right_lane_boundary")]
         points, starts = _polyline_points(sides)
         area_points, area_starts = _polyline_points([a["area_boundary"] for a in areas])
         edge_points, edge_starts = _polyline_points(
             [c[edge] for c in crossings for edge in ("edge1", "edge2")])
-        if any(not area["area_boundary"] for area in areas):
-            # av2 closes each polygon with its first vertex, which an empty one lacks
-            raise IndexError("list index out of range")
-        lane_types = [_lane_type(lane["lane_type"]) for lane in lanes]
-        marks = [(_mark(lane["left_lane_mark_type"]), _mark(lane["right_lane_mark_type"]))
+        lane_types = [_LANE_TYPES[lane["lane_type"]] for lane in lanes]
+        marks = [(_MARKS[lane["left_lane_mark_type"]], _MARKS[lane["right_lane_mark_type"]])
                  for lane in lanes]
-    except Exception as exc:
-        raise SceneError(path, f"unreadable map archive ({type(exc).__name__}: {exc})") from exc
-    return MapArrays(lanes, lane_types, marks, points, starts, areas, area_points, area_starts,
-                     crossings, edge_points, edge_starts)
+    except OutsideFastPath:
+        raise
+    except Exception as exc:  # not what the official archives hold: av2's loader decides
+        raise OutsideFastPath(f"{type(exc).__name__}: {exc}") from exc
+    return MapArrays(lanes, lane_types, marks, intersections, points, starts, areas, area_points,
+                     area_starts, crossings, edge_points, edge_starts)
 
 
 def map_content(arrays: MapArrays, centerlines: list[np.ndarray]) -> MapContent:
@@ -337,7 +374,7 @@ def map_content(arrays: MapArrays, centerlines: list[np.ndarray]) -> MapContent:
             id=int(lane["id"]),
             centerline=centerlines[i],
             lane_type=arrays.lane_types[i],
-            is_intersection=bool(lane["is_intersection"]),
+            is_intersection=arrays.intersections[i],
             left_boundary=points[starts[2 * i] : starts[2 * i + 1], :2],
             right_boundary=points[starts[2 * i + 1] : starts[2 * i + 2], :2],
             left_neighbor=lane["left_neighbor_id"],
@@ -363,7 +400,7 @@ def map_content(arrays: MapArrays, centerlines: list[np.ndarray]) -> MapContent:
 def read_map(path: Path) -> MapContent:
     """Read an AV2 map archive: `parse_map`, `midpoint_centerlines`, `map_content`.
 
-    Raises `SceneError` naming `path` when the file is not a readable map archive.
+    Raises `OutsideFastPath` for an archive the fast path does not take.
     """
     arrays = parse_map(path)
     return map_content(arrays, midpoint_centerlines(arrays.points, arrays.starts))

@@ -1,8 +1,10 @@
 """The fast AV2 reader against av2's loaders: equal scenes, features, cache items and errors.
 
 The reference is ``Av2Adapter(reader="av2")``: av2's ``load_argoverse_scenario_parquet`` and
-``ArgoverseStaticMap.from_json`` followed by the adapter's conversion. Equality is exact (every
-array equal bit for bit, which is stronger than the 1e-9 m the fast path promises).
+``ArgoverseStaticMap.from_json`` followed by the adapter's conversion. Equality is exact: every
+array of the same dtype and shape with the same bytes, ids equal in value and type. Files
+outside the official schema go through av2's loaders on the fast path too (`OutsideFastPath`);
+the tests check both that the real samples take the fast path and that odd files behave alike.
 """
 
 from __future__ import annotations
@@ -18,8 +20,8 @@ from bad_inputs import AV2_CASES, AV2_VALID_CASES, make_av2_corpus
 
 from trajbench.data.batch import SceneDataset
 from trajbench.data.preprocess import preprocess
-from trajbench.datasets.argoverse2 import Av2Adapter
-from trajbench.datasets.av2_columnar import midpoint_centerlines, parse_json, resample_by_arc
+from trajbench.datasets.argoverse2 import Av2Adapter, load_columnar
+from trajbench.datasets.av2_columnar import midpoint_centerlines, resample_by_arc
 from trajbench.features.builder import build_features
 from trajbench.registry import DATASETS
 from trajbench.scene import Scene, SceneError
@@ -35,10 +37,15 @@ def real_files(root: Path) -> list[tuple[str, Path]]:
 
 
 def same_array(a: np.ndarray | None, b: np.ndarray | None) -> bool:
+    """Same dtype, shape and bytes (so -0.0 against 0.0 and NaN payloads count)."""
     if a is None or b is None:
         return a is None and b is None
     a, b = np.asarray(a), np.asarray(b)
-    return a.shape == b.shape and np.array_equal(a, b, equal_nan=a.dtype.kind == "f")
+    return a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
+
+
+def typed(values) -> list:
+    return [(type(v), v) for v in values]
 
 
 def assert_same_scene(a: Scene, b: Scene) -> None:
@@ -46,16 +53,19 @@ def assert_same_scene(a: Scene, b: Scene) -> None:
     assert a.meta == b.meta
     assert same_array(a.timestamps, b.timestamps)
     ta, tb = a.tracks, b.tracks
-    assert ta.ids == tb.ids and ta.object_types == tb.object_types and ta.roles == tb.roles
+    assert typed(ta.ids) == typed(tb.ids) and ta.object_types == tb.object_types
+    assert ta.roles == tb.roles
+    assert (a.meta.scenario_id, a.meta.city) == (b.meta.scenario_id, b.meta.city)
     for name in ("categories", "positions", "valid", "headings", "velocities"):
-        x, y = getattr(ta, name), getattr(tb, name)
-        assert same_array(x, y) and x.dtype == y.dtype, name
+        assert same_array(getattr(ta, name), getattr(tb, name)), name
     assert len(a.map.lanes) == len(b.map.lanes)
     for la, lb in zip(a.map.lanes, b.map.lanes, strict=True):
         for name in ("id", "lane_type", "is_intersection", "turn_direction", "has_traffic_control",
                      "left_neighbor", "right_neighbor", "predecessors", "successors",
                      "left_mark", "right_mark"):
-            assert getattr(la, name) == getattr(lb, name), (la.id, name)
+            x, y = getattr(la, name), getattr(lb, name)
+            assert (type(x), x) == (type(y), y), (la.id, name)
+        assert typed(la.predecessors + la.successors) == typed(lb.predecessors + lb.successors)
         for name in ("centerline", "left_boundary", "right_boundary"):
             assert same_array(getattr(la, name), getattr(lb, name)), (la.id, name)
     assert [d.id for d in a.map.drivable_areas] == [d.id for d in b.map.drivable_areas]
@@ -84,7 +94,12 @@ def test_every_real_scene_is_equal_on_both_paths(av2_root):
     files = real_files(av2_root)
     assert len(files) == 21
     for split, path in files:
-        assert assert_same_outcome(path, split) is not None
+        scene = assert_same_outcome(path, split)
+        assert scene is not None
+        # and the real files take the fast path itself (OutsideFastPath would raise here)
+        columnar = load_columnar(path, path.with_name(
+            f"log_map_archive_{path.stem.removeprefix('scenario_')}.json"), split)
+        assert_same_scene(columnar, scene)
 
 
 def test_every_real_scene_has_equal_features(av2_root):
@@ -147,11 +162,12 @@ def source(av2_root, tmp_path_factory) -> tuple[pd.DataFrame, dict, Path]:
     return frame, archive, tmp_path_factory.mktemp("av2-edge")
 
 
-def write_variant(out: Path, name: str, frame: pd.DataFrame, archive: dict | str) -> Path:
+def write_variant(out: Path, name: str, frame: pd.DataFrame, archive: dict | str,
+                  index: bool = False) -> Path:
     folder = out / name
     folder.mkdir()
     path = folder / f"scenario_{name}.parquet"
-    frame.to_parquet(path, index=False)
+    frame.to_parquet(path, index=index)
     text = archive if isinstance(archive, str) else json.dumps(archive)
     (folder / f"log_map_archive_{name}.json").write_text(text)
     return path
@@ -177,7 +193,28 @@ def _frame_edits(frame: pd.DataFrame) -> dict[str, pd.DataFrame]:
     not_focal = frame.copy()
     not_focal.loc[focal, "object_category"] = 2
     float32 = frame.astype({"position_x": "float32", "heading": "float32"})
-    return {"shuffled-rows": shuffled, "repeated-timestep": repeated, "null-track-id": null_id,
+    bad_category = frame.copy()
+    bad_category.loc[bad_category["track_id"].isin(others[3:5]), "object_category"] = 9
+    null_category = frame.astype({"object_category": "Int64"})
+    later_row = null_category.index[null_category["track_id"] == others[5]][1:2]
+    null_category.loc[later_row, "object_category"] = pd.NA
+    categorical = frame.copy()
+    categorical["track_id"] = pd.Categorical(
+        frame["track_id"], categories=["zzz-unused", *sorted(frame["track_id"].unique())[::-1]])
+    numeric_ids = frame.copy()
+    numeric_ids["track_id"] = pd.factorize(frame["track_id"])[0] * 7 + 3
+    numeric_ids["focal_track_id"] = int(numeric_ids.loc[focal, "track_id"].iloc[0])
+    null_step = frame.astype({"timestep": "Int64"})
+    null_step.loc[null_step.index[7], "timestep"] = pd.NA
+    null_city = frame.copy()
+    null_city["city"] = null_city["city"].astype(object)
+    null_city.loc[null_city.index[0], "city"] = None
+    return {"bad-category": bad_category, "null-category-later-row": null_category,
+            "string-category": frame.astype({"object_category": str}),
+            "categorical-track-ids": categorical, "integer-track-ids": numeric_ids,
+            "negative-num-timestamps": frame.assign(num_timestamps=-5), "null-city": null_city,
+            "string-coordinates": frame.astype({"position_x": str}), "null-timestep": null_step,
+            "shuffled-rows": shuffled, "repeated-timestep": repeated, "null-track-id": null_id,
             "timestep-out-of-range": bad_step, "no-focal-states": no_focal,
             "focal-not-focal": not_focal, "float32-columns": float32, "short-grid":
             frame[frame["timestep"] < 100].assign(num_timestamps=100)}
@@ -198,7 +235,23 @@ def _map_edits(archive: dict) -> dict[str, dict | str]:
     bad_type = {**archive, "lane_segments": {**lanes, key: dict(lane, lane_type="TRAM")}}
     long_boundary = dict(lane, left_lane_boundary=[
         {"x": float(x), "y": float(np.sin(x / 7.0)), "z": 0.01 * x} for x in range(300)])
+    missing_key = dict(lane)
+    del missing_key["successors"]
+    invalid_earlier = {"first": dict(lane, lane_type="TRAM"), **lanes}
+    as_ints = json.loads(json.dumps(archive), parse_float=lambda v: int(float(v)))
+    none_point = dict(lane, left_lane_boundary=[{"x": None, "y": 0.0, "z": 0.0}]
+                      + lane["left_lane_boundary"][1:])
+    crossing = next(iter(archive["pedestrian_crossings"].values()))
     return {
+        "missing-successors": {**archive, "lane_segments": {**lanes, key: missing_key}},
+        "repeated-id-invalid-first": {**archive, "lane_segments": invalid_earlier},
+        "integer-coordinates": as_ints,
+        "none-coordinate": {**archive, "lane_segments": {**lanes, key: none_point}},
+        "empty-crossing-edge": {**archive, "pedestrian_crossings": {
+            **archive["pedestrian_crossings"], "x": dict(crossing, id=5, edge1=[])}},
+        "huge-lane-id": json.dumps(archive).replace(f'"id": {lane["id"]},',
+                                                    f'"id": {2 ** 70},', 1),
+        "no-drivable-areas": {k: v for k, v in archive.items() if k != "drivable_areas"},
         "one-point-boundary": {**archive, "lane_segments": {**lanes, key: one_point}},
         "zero-length-boundary": {**archive, "lane_segments": {**lanes, key: flat}},
         "repeated-boundary-point": {**archive, "lane_segments": {**lanes, key: repeated_point}},
@@ -218,19 +271,16 @@ def test_frame_edge_cases_behave_the_same(source):
         path = write_variant(out, name, edited, archive)
         assert_same_outcome(path, "val")
         assert_same_outcome(path, "test")
+    shifted = frame.set_axis(np.arange(len(frame))[::-1] + 3)  # label 0 is not row 0 (or absent)
+    for name, edited in {"reversed-index": shifted, "range-index-from-5": frame.set_axis(
+            pd.RangeIndex(5, 5 + len(frame)))}.items():
+        assert_same_outcome(write_variant(out, name, edited, archive, index=True))
 
 
 def test_map_edge_cases_behave_the_same(source):
     frame, archive, out = source
     for name, edited in _map_edits(archive).items():
         assert_same_outcome(write_variant(out, name, frame, edited))
-
-
-def test_orjson_refusals_fall_back_to_the_standard_parser():
-    assert np.isnan(parse_json(b'{"x": NaN}')["x"])
-    assert parse_json(b'{"x": Infinity, "id": 4294967297}') == {"x": np.inf, "id": 4294967297}
-    with pytest.raises(ValueError):
-        parse_json(b'{"x": ')
 
 
 # --- the vectorised centerline against av2's functions ----------------------------------------

@@ -44,7 +44,8 @@ key's transformed bytes in schema order. The transform depends only on the dtype
 Reading does only exact operations: decompress, unshuffle, the inverse delta (a wrap-around
 cumulative sum on the same unsigned view) and reshape; no float arithmetic, so every scene reads
 back bit for bit (NaN payloads and -0.0 included) on every machine. Each frame carries zstd's
-content checksum: a corrupt scene raises rather than reading back wrong. A shard of another
+content checksum: a corrupt frame raises rather than reading back wrong (the header, i.e. the
+schemas and the offsets, carries no checksum of its own). A shard of another
 format (``trajbench-cache/1``, before the codec) is refused with one line that names the file
 and says to re-run ``trajbench preprocess``.
 
