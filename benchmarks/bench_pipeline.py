@@ -9,11 +9,12 @@ Usage::
 Everything is measured in one run, so that the ratios are comparable (absolute times on a shared
 machine are not):
 
-* **Stages** on the real AV2 samples (val + test + fixture-variant), ms per scene, both paths:
+* **Stages** on the real AV2 samples (val + test + fixture-variant), ms per scene, both paths
+  (each pass in a fresh process, passes alternating):
   ``reader=av2`` (av2's ``load_argoverse_scenario_parquet`` / ``ArgoverseStaticMap.from_json`` /
   ``get_lane_segment_centerline``, the adapter's conversion, shards in the raw v1 layout) and the
   default fast path (`trajbench.datasets.av2_columnar`, compressed v2 shards). The features are
-  the same code on both paths. Each scene is read ``--repeats`` times after one warm-up pass.
+  the same code on both paths. ``--repeats`` timed passes per path, each after a warm-up pass.
 * **Cache**: bytes per scene (whole shard files / scenes) of the raw v1 layout (every array
   stored as is, as ``trajbench-cache/1`` did) and of the v2 shards, per key; the time of one
   dataset item (shard read + assemble) from each.
@@ -31,7 +32,6 @@ The header names the CPU, torch's CPU capability and the revision.
 from __future__ import annotations
 
 import argparse
-import gc
 import os
 import platform
 import statistics
@@ -69,6 +69,7 @@ from trajbench.revision import git_revision
 from trajbench.scene import SceneMap
 
 STAGES = ("parquet", "map", "centerlines", "scene", "features", "write")
+PATHS = ("av2", "fast")
 STAGE_NOTES = {
     "parquet": "av2: check + load_argoverse_scenario_parquet; fast: read_scenario",
     "map": "av2: ArgoverseStaticMap.from_json; fast: parse_map (orjson, arrays)",
@@ -195,23 +196,44 @@ def item_seconds(cache_dir: Path, repeats: int = 3) -> float:
     return statistics.median(times)
 
 
-def stage_table(files: list[tuple[str, Path]], repeats: int, work: Path) -> dict[str, Any]:
-    """Mean ms per scene of every stage, both paths, plus the two shards' bytes and item times."""
+def stage_pass(name: str, files: list[tuple[str, Path]]) -> dict[str, list[float]]:
+    """One warm-up and one timed pass of path `name` over `files`, in this process.
+
+    Run in a fresh process per pass (`stage_table`): the av2 path leaves a large heap behind,
+    which slows whatever runs after it in the same process, and a real preprocess runs one path.
+    """
     config = FeatureConfig.av2()
-    runners: dict[str, Callable] = {"av2": av2_stages, "fast": fast_stages}
-    totals: dict[str, dict[str, list[float]]] = {p: {s: [] for s in STAGES} for p in runners}
-    prims: dict[str, list[Any]] = {}
-    for rep in range(repeats + 1):
-        for name, run in runners.items():  # alternating passes, so drifts hit both paths alike
-            gc.collect()  # the av2 path's garbage must not be collected in the fast path's time
-            got = []
-            for split, path in files:
-                seconds, p = run(split, path, config)
-                got.append(p)
-                if rep:
-                    for stage, value in seconds.items():
-                        totals[name][stage].append(value)
-            prims[name] = got
+    run = {"av2": av2_stages, "fast": fast_stages}[name]
+    times: dict[str, list[float]] = {stage: [] for stage in STAGES if stage != "write"}
+    for rep in range(2):
+        for split, path in files:
+            seconds, _ = run(split, path, config)
+            if rep:
+                for stage, value in seconds.items():
+                    times[stage].append(value)
+    return times
+
+
+def stage_table(files: list[tuple[str, Path]], repeats: int, work: Path) -> dict[str, Any]:
+    """Mean ms per scene of every stage, both paths, plus the two shards' bytes and item times.
+
+    Each pass runs in a fresh process; the passes alternate (av2, fast, av2, ...) so that drifts
+    of a shared machine hit both paths alike.
+    """
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    config = FeatureConfig.av2()
+    totals: dict[str, dict[str, list[float]]] = {p: {s: [] for s in STAGES} for p in PATHS}
+    spawn = multiprocessing.get_context("spawn")
+    for _ in range(repeats):
+        for name in PATHS:
+            with ProcessPoolExecutor(max_workers=1, mp_context=spawn) as pool:
+                for stage, values in pool.submit(stage_pass, name, files).result().items():
+                    totals[name][stage].extend(values)
+    # the two paths give the same primitives (tests/datasets/test_av2_columnar.py)
+    fast = [build_primitives(Av2Adapter().load(path, split), config) for split, path in files]
+    prims = {"av2": fast, "fast": fast}
     # one shard per split folder (v1 cannot hold 110-step and 50-step scenes in one shard)
     groups: dict[str, list[int]] = {}
     for i, (_, path) in enumerate(files):
