@@ -344,24 +344,38 @@ def copies_root(files: list[tuple[str, Path]], copies: int, work: Path) -> Path:
     return root
 
 
-def preprocess_section(root: Path, workers: int, work: Path) -> tuple[list[str], float]:
-    """End-to-end preprocess rates (scenes/s); also returns the fast path's 1-worker rate."""
-    runs = [("fast", 1), ("fast", workers), ("av2", 1)]
-    rates = {}
-    for reader, w in runs:
-        out = work / f"pre-{reader}-{w}"
-        t0 = time.perf_counter()
-        report = preprocess(Av2Adapter(reader), root, "val", out, workers=w, shard_size=16,
-                            progress=False)
-        seconds = time.perf_counter() - t0
-        if report.failed:
-            raise RuntimeError(f"preprocess {reader} failed on {report.failed} scenes")
-        rates[(reader, w)] = report.succeeded / seconds
-    n = report.succeeded
-    fast1, fastw, ref = rates[("fast", 1)], rates[("fast", workers)], rates[("av2", 1)]
+def preprocess_rate(reader: str, root: Path, workers: int, out: Path) -> float:
+    """Scenes per second of one ``preprocess`` run (fresh cache folder `out`)."""
+    t0 = time.perf_counter()
+    report = preprocess(Av2Adapter(reader), root, "val", out, workers=workers, shard_size=16,
+                        progress=False)
+    seconds = time.perf_counter() - t0
+    if report.failed:
+        raise RuntimeError(f"preprocess {reader} failed on {report.failed} scenes")
+    return report.succeeded / seconds
+
+
+def preprocess_section(root: Path, workers: int, work: Path,
+                       repeats: int = 3) -> tuple[list[str], float]:
+    """End-to-end preprocess rates (scenes/s); also returns the fast path's 1-worker rate.
+
+    The fast path's 1-worker and `workers`-worker runs alternate `repeats` times (medians and
+    the median of the per-round ratios are reported: single runs on a shared machine vary by
+    20 %); the av2 path runs once (it takes 5x as long).
+    """
+    one, many = [], []
+    for k in range(repeats):
+        one.append(preprocess_rate("fast", root, 1, work / f"pre-fast-1-{k}"))
+        many.append(preprocess_rate("fast", root, workers, work / f"pre-fast-{workers}-{k}"))
+    ref = preprocess_rate("av2", root, 1, work / "pre-av2-1")
+    n = len(list((root / "val").iterdir()))
+    fast1, fastw = statistics.median(one), statistics.median(many)
+    ratios = ", ".join(f"{m / o:.2f}" for o, m in zip(one, many, strict=True))
     return ["", f"### preprocess end to end ({n} scenes: copies of the real val scenes)", "",
-            f"- fast path, 1 worker: {fast1:.1f} scenes/s",
-            f"- fast path, {workers} workers: {fastw:.1f} scenes/s ({fastw / fast1:.2f}x)",
+            f"- fast path, 1 worker: {fast1:.1f} scenes/s (median of {repeats})",
+            f"- fast path, {workers} workers: {fastw:.1f} scenes/s (median of {repeats}); "
+            f"{workers} workers / 1 per round: {ratios} (median "
+            f"{statistics.median([m / o for o, m in zip(one, many, strict=True)]):.2f}x)",
             f"- av2 path, 1 worker: {ref:.1f} scenes/s (fast path {fast1 / ref:.1f}x)"], fast1
 
 
