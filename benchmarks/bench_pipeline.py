@@ -356,7 +356,7 @@ def preprocess_rate(reader: str, root: Path, workers: int, out: Path) -> float:
 
 
 def preprocess_section(root: Path, workers: int, work: Path,
-                       repeats: int = 3) -> tuple[list[str], float]:
+                       repeats: int = 5) -> tuple[list[str], float]:
     """End-to-end preprocess rates (scenes/s); also returns the fast path's 1-worker rate.
 
     The fast path's 1-worker and `workers`-worker runs alternate `repeats` times (medians and

@@ -14,6 +14,7 @@ processes die with the parent (`die_with_parent`): a killed run leaves no orphan
 from __future__ import annotations
 
 import ctypes
+import gc
 import json
 import logging
 import multiprocessing
@@ -206,6 +207,9 @@ def preprocess(
             bar.set_postfix(failed=len(fails))
     else:
         ctx = multiprocessing.get_context("fork" if os.name == "posix" else "spawn")
+        # forked workers inherit this process's objects: frozen, the workers' garbage
+        # collections skip them (and do not copy their pages on write)
+        gc.freeze()
         pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
                                    initializer=die_with_parent, initargs=(os.getpid(),))
         try:
@@ -218,6 +222,8 @@ def preprocess(
             pool.shutdown(wait=False, cancel_futures=True)
             bar.close()
             raise
+        finally:
+            gc.unfreeze()
         pool.shutdown()
     bar.close()
     return _finish(cache_dir, chunks, resumed, len(todo), time.perf_counter() - t0)
