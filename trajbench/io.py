@@ -45,16 +45,36 @@ def durable_replace(tmp: Path, path: Path) -> None:
         os.close(fd)
 
 
+def process_running(pid: int) -> bool:
+    """Whether process `pid` exists and is not a zombie (killed, not yet reaped by its parent).
+
+    A killed worker whose parent died too stays a zombie until init reaps it, which in a
+    container may be never; it still answers ``kill(pid, 0)``. Zombies are read from
+    ``/proc/PID/stat`` where there is one (Linux); elsewhere ``kill(pid, 0)`` decides.
+    """
+    try:
+        os.kill(pid, 0)  # raises if no such process
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # alive, owned by someone else
+        return True
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return True
+    return stat[stat.rindex(")") + 2 :].split()[0] not in ("Z", "X")
+
+
 def remove_stale_temp_files(folder: Path) -> None:
-    """Delete temp files left by writers that are no longer running."""
+    """Delete temp files left by writers that are no longer running (`process_running`)."""
     for tmp in Path(folder).glob(".*.tmp-*"):
         try:
             pid = int(tmp.name.rsplit("-", 1)[1])
-            os.kill(pid, 0)  # raises if no such process
-        except (ValueError, ProcessLookupError):
+        except ValueError:
             tmp.unlink(missing_ok=True)
-        except PermissionError:  # alive, owned by someone else
-            pass
+            continue
+        if not process_running(pid):
+            tmp.unlink(missing_ok=True)
 
 
 def atomic_write_text(path: Path, text: str) -> None:
