@@ -32,8 +32,8 @@ The header names the CPU, torch's CPU capability and the revision.
 from __future__ import annotations
 
 import argparse
+import json
 import os
-import platform
 import statistics
 import tempfile
 import time
@@ -49,7 +49,6 @@ from av2.map.map_api import ArgoverseStaticMap
 
 from trajbench.data.batch import SceneDataset, collate_scenes
 from trajbench.data.cache import (
-    ShardReader,
     save_safetensors,
     stored_bytes_per_key,
     write_shard,
@@ -65,30 +64,20 @@ from trajbench.datasets.argoverse2 import (
 )
 from trajbench.features.builder import assemble, build_primitives
 from trajbench.features.config import FeatureConfig
+from trajbench.precision import cpu_info
 from trajbench.revision import git_revision
-from trajbench.scene import SceneMap
 
 STAGES = ("parquet", "map", "centerlines", "scene", "features", "write")
 PATHS = ("av2", "fast")
 STAGE_NOTES = {
     "parquet": "av2: check + load_argoverse_scenario_parquet; fast: read_scenario",
     "map": "av2: ArgoverseStaticMap.from_json; fast: parse_map (orjson, arrays)",
-    "centerlines": "av2: get_lane_segment_centerline per lane; fast: midpoint_centerlines",
+    "centerlines": "av2: get_lane_segment_centerline per lane; fast: lane_centerlines",
     "scene": "tracks onto the grid, map objects, Scene (av2: scenario_to_scene, centerlines "
              "looked up)",
     "features": "build_primitives (the same code on both paths)",
     "write": "one shard of all scenes: v1 raw layout / v2 compressed, per scene",
 }
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
 
 
 def real_files(root: Path) -> list[tuple[str, Path]]:
@@ -130,14 +119,12 @@ def fast_stages(split: str, path: Path, config: FeatureConfig) -> tuple[dict[str
     t1 = time.perf_counter()
     arrays = av2_columnar.parse_map(map_path(path))
     t2 = time.perf_counter()
-    centerlines = av2_columnar.midpoint_centerlines(arrays.points, arrays.starts)
+    centerlines = av2_columnar.lane_centerlines(arrays)
     t3 = time.perf_counter()
     num_steps = grid_steps(len(columns.timestamps_ns), split, path)
     tracks = av2_columnar.scenario_tracks(columns, num_steps, path)
-    content = av2_columnar.map_content(arrays, centerlines)
     scene = build_scene(columns.scenario_id, columns.city, columns.timestamps_ns[:num_steps],
-                        tracks, SceneMap(content.lanes, content.drivable_areas,
-                                         content.crossings), split, path)
+                        tracks, av2_columnar.map_content(arrays, centerlines), split, path)
     t4 = time.perf_counter()
     prims = build_primitives(scene, config)
     t5 = time.perf_counter()
@@ -157,8 +144,6 @@ def write_raw_shard(path: Path, prims: list[Any]) -> None:
             parts = [part[None] for part in parts]
         tensors[f"a/{key}"] = np.ascontiguousarray(np.concatenate(parts, axis=0))
         tensors[f"n/{key}"] = np.array([len(part) for part in parts], dtype=np.int64)
-    import json
-
     save_safetensors(tensors, path, {"format": "trajbench-cache/1",
                                      "scenes": json.dumps([p.meta for p in prims])})
 
@@ -215,7 +200,7 @@ def stage_pass(name: str, files: list[tuple[str, Path]]) -> dict[str, list[float
 
 
 def stage_table(files: list[tuple[str, Path]], repeats: int, work: Path) -> dict[str, Any]:
-    """Mean ms per scene of every stage, both paths, plus the two shards' bytes and item times.
+    """Mean ms per scene of every stage, both paths, and the v1 raw shards (one per split folder).
 
     Each pass runs in a fresh process; the passes alternate (av2, fast, av2, ...) so that drifts
     of a shared machine hit both paths alike.
@@ -257,7 +242,7 @@ def stage_table(files: list[tuple[str, Path]], repeats: int, work: Path) -> dict
             totals[name]["write"].append(value / len(files))
     ms = {name: {stage: 1000 * float(np.mean(v)) for stage, v in stages.items()}
           for name, stages in totals.items()}
-    return {"ms": ms, "prims": prims, "shards": shards}
+    return {"ms": ms, "v1_shards": shards["av2"]}
 
 
 def print_stage_table(title: str, ms: dict[str, dict[str, float]], n: int) -> list[str]:
@@ -272,17 +257,22 @@ def print_stage_table(title: str, ms: dict[str, dict[str, float]], n: int) -> li
     return lines
 
 
-def cache_section(result: dict[str, Any], group: str = "val") -> list[str]:
-    """Bytes per scene and per key, v1 raw layout against v2, and the item read times."""
+def cache_section(result: dict[str, Any], av2_root: Path, work: Path) -> list[str]:
+    """Bytes per scene and per key, v1 raw layout against v2, and the item read times.
+
+    The v2 side is a real ``preprocess`` of the val split into one shard; the v1 side the raw
+    layout of the same scenes (`write_raw_shard`, written by `stage_table`).
+    """
     config = FeatureConfig.av2()
-    v1_shard, v2_shard = result["shards"]["av2"][group], result["shards"]["fast"][group]
-    n = len(ShardReader(v2_shard))
+    v1_shard = result["v1_shards"]["val"]
+    n = len(Av2Adapter().scenario_files(av2_root, "val"))
+    report = preprocess(Av2Adapter(), av2_root, "val", work / "v2-cache", shard_size=n,
+                        progress=False)
+    v2_dir = report.cache_dir
     v1_bytes = v1_shard.stat().st_size / n
-    v2_dir = v2_shard.parent.parent
-    v2_bytes = v2_shard.stat().st_size / n
-    _index_cache(v2_dir, v2_shard, n)
+    v2_bytes = sum(f.stat().st_size for f in (v2_dir / "shards").iterdir()) / n
     per_key = stored_bytes_per_key(v2_dir)
-    lines = ["", f"### Cache (the {n} real {group} scenes in one shard)", "",
+    lines = ["", f"### Cache (the {n} real val scenes in one shard)", "",
              f"v1 raw layout {v1_bytes:,.0f} B/scene, v2 {v2_bytes:,.0f} B/scene "
              f"({v1_bytes / v2_bytes:.2f}x smaller)", "",
              "| key | raw B/scene (v1) | v2 B/scene (each key compressed alone) |",
@@ -311,23 +301,6 @@ def _median_seconds(fn: Callable[[], Any], repeats: int = 5) -> float:
         fn()
         times.append(time.perf_counter() - t0)
     return statistics.median(times)
-
-
-def _index_cache(cache_dir: Path, shard: Path, n: int) -> None:
-    """Make the benchmark's one v2 shard a complete cache (config + index), as preprocess does."""
-    import json
-
-    (cache_dir / "config.json").write_text(json.dumps({
-        "feature_config": FeatureConfig.av2().to_dict(), "code_version": _code_version()}))
-    (cache_dir / "index.json").write_text(json.dumps({
-        "scenes": n, "failed": 0, "total": n, "failures": [],
-        "shards": [{"file": str(shard.relative_to(cache_dir)), "scenes": n, "failed": 0}]}))
-
-
-def _code_version() -> str:
-    from trajbench.data.cache import code_version
-
-    return code_version()
 
 
 def copies_root(files: list[tuple[str, Path]], copies: int, work: Path) -> Path:
@@ -461,16 +434,15 @@ def main() -> None:
                         "preprocess (1 worker) on the same copies")
     parser.add_argument("--out", help="also write the report to this markdown file")
     args = parser.parse_args()
-    import torch
-
     work = Path(tempfile.mkdtemp(prefix="trajbench-bench-"))
+    cpu = cpu_info()
     lines = [f"# bench_pipeline at {git_revision()}", "",
-             f"CPU: {cpu_model()}, {os.cpu_count()} cores, torch CPU capability "
-             f"{torch.backends.cpu.get_cpu_capability()}; repeats {args.repeats}", ""]
+             f"CPU: {cpu.model}, {os.cpu_count()} cores, torch CPU capability "
+             f"{cpu.capability}; repeats {args.repeats}", ""]
     files = real_files(Path(args.shared) / "av2")
     result = stage_table(files, args.repeats, work)
     lines += print_stage_table("Real AV2 samples", result["ms"], len(files))
-    lines += cache_section(result)
+    lines += cache_section(result, Path(args.shared) / "av2", work)
     av1_root = Path(args.shared) / "av1"
     if (av1_root / "sample").is_dir():
         lines += av1_section(av1_root, args.repeats)

@@ -204,16 +204,9 @@ def load_columnar(path: Path, map_path: Path, split: str) -> Scene:
     parquet's, the map's, then the tracks'.
     """
     columns = av2_columnar.read_scenario(path)
-    arrays = av2_columnar.parse_map(map_path)
-    try:
-        centerlines = av2_columnar.midpoint_centerlines(arrays.points, arrays.starts)
-    except Exception as exc:  # av2's own function failed on a degenerate lane: let av2 decide
-        raise av2_columnar.OutsideFastPath(f"centerlines: {type(exc).__name__}") from exc
-    content = av2_columnar.map_content(arrays, centerlines)
+    scene_map = av2_columnar.read_map(map_path)
     num_steps = grid_steps(len(columns.timestamps_ns), split, path)
     tracks = av2_columnar.scenario_tracks(columns, num_steps, path)
-    scene_map = SceneMap(lanes=content.lanes, drivable_areas=content.drivable_areas,
-                         crossings=content.crossings)
     return build_scene(columns.scenario_id, columns.city, columns.timestamps_ns[:num_steps],
                        tracks, scene_map, split, path)
 

@@ -59,6 +59,7 @@ from trajbench.scene import (
     ObjectType,
     PedestrianCrossing,
     SceneError,
+    SceneMap,
     TrackCategory,
     Tracks,
 )
@@ -277,15 +278,6 @@ def scenario_tracks(cols: ScenarioColumns, num_steps: int, source: Path | str) -
 # ---------------------------------------------------------------------------------------- map
 
 
-@dataclass(frozen=True)
-class MapContent:
-    """The parts of an AV2 map archive a `Scene` holds (city frame)."""
-
-    lanes: tuple[LaneSegment, ...]
-    drivable_areas: tuple[DrivableArea, ...]
-    crossings: tuple[PedestrianCrossing, ...]
-
-
 def _by_id(entries: Any, what: str) -> list[dict[str, Any]]:
     """The entries in file order; `OutsideFastPath` if ids repeat or are not integers."""
     values = list(entries.values())
@@ -366,8 +358,8 @@ def parse_map(path: Path) -> MapArrays:
                      area_starts, crossings, edge_points, edge_starts)
 
 
-def map_content(arrays: MapArrays, centerlines: list[np.ndarray]) -> MapContent:
-    """The `Scene` map objects from `parse_map`'s arrays and `midpoint_centerlines`' output."""
+def map_content(arrays: MapArrays, centerlines: list[np.ndarray]) -> SceneMap:
+    """The `Scene`'s map (city frame) from `parse_map`'s arrays and `lane_centerlines`."""
     points, starts = arrays.points, arrays.starts
     lane_segments = tuple(
         LaneSegment(
@@ -394,16 +386,25 @@ def map_content(arrays: MapArrays, centerlines: list[np.ndarray]) -> MapContent:
     cross = tuple(PedestrianCrossing(int(c["id"]), e[es[2 * i] : es[2 * i + 1], :2],
                                      e[es[2 * i + 1] : es[2 * i + 2], :2])
                   for i, c in enumerate(arrays.crossings))
-    return MapContent(lanes=lane_segments, drivable_areas=tuple(drivable), crossings=cross)
+    return SceneMap(lanes=lane_segments, drivable_areas=tuple(drivable), crossings=cross)
 
 
-def read_map(path: Path) -> MapContent:
-    """Read an AV2 map archive: `parse_map`, `midpoint_centerlines`, `map_content`.
+def lane_centerlines(arrays: MapArrays) -> list[np.ndarray]:
+    """`midpoint_centerlines` of the parsed lanes; `OutsideFastPath` where av2's own function
+    fails on a degenerate lane (the av2 path then reports it)."""
+    try:
+        return midpoint_centerlines(arrays.points, arrays.starts)
+    except Exception as exc:
+        raise OutsideFastPath(f"centerlines: {type(exc).__name__}") from exc
+
+
+def read_map(path: Path) -> SceneMap:
+    """Read an AV2 map archive: `parse_map`, `lane_centerlines`, `map_content`.
 
     Raises `OutsideFastPath` for an archive the fast path does not take.
     """
     arrays = parse_map(path)
-    return map_content(arrays, midpoint_centerlines(arrays.points, arrays.starts))
+    return map_content(arrays, lane_centerlines(arrays))
 
 
 # -------------------------------------------------------------------------------- centerlines
