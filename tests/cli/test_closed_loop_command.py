@@ -8,6 +8,7 @@ import math
 from pathlib import Path
 
 import pytest
+from torch_threads import one_torch_thread
 
 from trajbench.cli import main
 
@@ -18,12 +19,8 @@ TINY_DGFNET = {"d_actor": 16, "d_lane": 16, "d_rpe": 16, "d_embed": 16, "d_decod
 
 @pytest.fixture(autouse=True)
 def one_thread():
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+    with one_torch_thread():
+        yield
 
 
 def _run(args: list[str], capsys) -> tuple[int, str, str]:

@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from torch_threads import one_torch_thread
 
 SMALL_DGFNET = {"d_actor": 16, "d_lane": 16, "d_rpe": 16, "d_embed": 16, "d_decoder_first": 16,
                 "d_decoder_final": 32, "n_interact": 1, "n_scene_layer": 1,
@@ -20,12 +21,8 @@ SMALL_DGFNET = {"d_actor": 16, "d_lane": 16, "d_rpe": 16, "d_embed": 16, "d_deco
 def one_thread():
     """One torch thread, as the runs use (``--threads 1``): deterministic and, on small shared
     machines, much faster than oversubscribed intra-op threads."""
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+    with one_torch_thread():
+        yield
 
 
 @pytest.fixture(scope="session")

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from torch_threads import one_torch_thread
 
 from trajbench.cli import main
 from trajbench.engine import is_done
@@ -27,10 +28,8 @@ SMALL_DGFNET = {"d_actor": 16, "d_lane": 16, "d_rpe": 16, "d_embed": 16, "d_deco
 
 @pytest.fixture(scope="module", autouse=True)
 def ckpt_one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+    with one_torch_thread():
+        yield
 
 
 @pytest.fixture(scope="module")

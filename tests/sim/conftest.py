@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from torch_threads import one_torch_thread
 
 #: a real AV2 val scenario with a focal and three scored tracks (four agents)
 MULTI_AGENT = "0a09b183-3553-4c85-9a12-976409e4aeab"
@@ -13,12 +14,8 @@ MULTI_AGENT = "0a09b183-3553-4c85-9a12-976409e4aeab"
 @pytest.fixture(scope="session", autouse=True)
 def one_thread():
     """One torch thread: deterministic and fast on small shared machines."""
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+    with one_torch_thread():
+        yield
 
 
 @pytest.fixture(scope="session")
