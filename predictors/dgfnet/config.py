@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from typing import Any
+from typing import Any, ClassVar
 
 #: input and horizon sizes per feature layout: the reference AV1 model and the AV2 port of
 #: Appendix C (`layout` matches on the input sizes; ``n_fpn_scale`` follows the history length)
@@ -26,7 +26,15 @@ class DGFNetConfig:
     first-stage trajectories), ``ffi`` (future-feature interaction) and ``sff`` (final decoder
     fed by a concatenation of two 128-d streams). The first-stage decoder and the reliable
     future-trajectory encoder exist when ``dm`` or ``ffi`` is on.
+
+    ``checkpoint_fusion``, ``tile_rows`` and ``bucket_ratio`` (`runtime_fields`) change how the
+    work is done, not the function, so they stay out of the run id: a run resumes with them
+    changed (e.g. ``--set checkpoint_fusion=true`` after an out-of-memory error).
     """
+
+    #: fields that do not change the function (left out of the run id, `engine.runs`)
+    runtime_fields: ClassVar[tuple[str, ...]] = ("checkpoint_fusion", "tile_rows",
+                                                 "bucket_ratio")
 
     # inputs
     in_actor: int = 3
@@ -47,9 +55,14 @@ class DGFNetConfig:
     n_scene_layer: int = 4
     n_edge_update_layers: int = 3
     n_scene_head: int = 8
-    #: recompute the fusion transformer's per-pair activations in backward (about 30 % less
-    #: training memory at batch 16, about 20 % slower; the function is unchanged)
+    #: recompute the fusion transformer's per-pair activations in backward (about 65 % less
+    #: saved-activation memory at batch 16, about 20 % slower; the function is unchanged)
     checkpoint_fusion: bool = False
+    #: pairs per query tile of the fusion transformer (`fusion.query_tiles`); None: the device's
+    #: default (8192 on a CPU, one tile per size class on CUDA); 0: one tile per class
+    tile_rows: int | None = None
+    #: scenes whose token counts lie within this ratio share one fusion size class
+    bucket_ratio: float = 1.15
     # attention blocks (scene-centric interaction, FFI)
     n_interact: int = 3
     n_head: int = 8
@@ -93,6 +106,10 @@ class DGFNetConfig:
             raise ValueError("t_obs must halve exactly n_fpn_scale - 1 times")
         if not 0 <= self.n_edge_update_layers <= self.n_scene_layer:
             raise ValueError("n_edge_update_layers must be within [0, n_scene_layer]")
+        if self.tile_rows is not None and self.tile_rows < 0:
+            raise ValueError("tile_rows must be >= 0 (0: one tile per size class) or null")
+        if not self.bucket_ratio >= 1.0:
+            raise ValueError("bucket_ratio must be >= 1")
 
     @property
     def first_stage(self) -> bool:

@@ -3,7 +3,7 @@
 The reference runs every sample alone on its N_i unpadded tokens, materialising the
 ``[N, N, 384]`` concatenation ``[E_ji; x_i; x_j]`` in every layer. Here:
 
-* scenes are packed (real tokens first) and fused in a few **size classes** (`size_buckets`:
+* scenes are packed (real tokens first) and fused in a few **size classes** (`size_classes`:
   token counts within ``bucket_ratio`` of each other share one padded ``[S, m, m, d]`` pair grid,
   about 7 % padded pairs on the benchmark scenes); the number of classes depends on the spread
   of scene sizes, not on the batch size;
@@ -17,7 +17,14 @@ The reference runs every sample alone on its N_i unpadded tokens, materialising 
   ``tile_rows`` pairs (`query_tiles`), so each tile's ``[S, c, m, d]`` tensors stay in the CPU
   cache instead of streaming the whole grid through memory once per elementwise op. Edges live
   as a list of tiles from layer to layer. The loop is over fixed-size blocks of work (like the
-  blocking of a matrix product), not over samples.
+  blocking of a matrix product), not over samples. On CUDA the default is one tile per size
+  class (`default_tile_rows`), where small tiles would only be launch-bound kernels;
+* every shape is known on the host: the token counts per scene are read back once (or given by
+  the caller), and size classes are cut from one on-device argsort, so a forward pass makes no
+  other host synchronisation.
+
+``tile_rows`` and ``bucket_ratio`` (config fields of the same names) change how the work is
+blocked, not the function: outputs and gradients agree to float rounding for any values.
 
 Padded pairs hold finite values (padded RPE entries and tokens are zeroed) and are never read by
 real ones: a pair only touches itself in the edge update, and padded keys have zero attention
@@ -27,6 +34,7 @@ is never applied (a per-query constant cannot change a softmax over keys), which
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import cast
 
 import torch
@@ -34,27 +42,48 @@ import torch.nn.functional as F
 from torch import nn
 from torch.utils.checkpoint import checkpoint
 
-#: Pairs per tile: [tile_rows, 128] fp32 is 4 MiB, which keeps a tile's working set in cache.
+#: Pairs per tile on a CPU: [tile_rows, 128] fp32 is 4 MiB, which keeps a tile's working set in
+#: cache. On CUDA the default is one tile per size class (`default_tile_rows`): there the tiles
+#: would only multiply small, launch-bound kernels.
 TILE_ROWS = 8192
+#: scenes whose token counts lie within this ratio share one size class
+BUCKET_RATIO = 1.15
 
 
-def size_buckets(counts: torch.Tensor, ratio: float) -> list[torch.Tensor]:
-    """Sample indices grouped into size classes: sorted by ``counts [B]``, a new class starts
-    when a count exceeds ``ratio`` x the smallest of the current class. The number of classes
-    depends on the spread of scene sizes (about log(max / min) / log(ratio)), not on B."""
-    order = torch.argsort(counts, stable=True)
-    sizes = counts[order].tolist()
-    groups, start = [], 0
+def default_tile_rows(device: torch.device) -> int:
+    """Pairs per query tile on `device`: `TILE_ROWS` on a CPU, 0 (one tile per class) else."""
+    return TILE_ROWS if device.type == "cpu" else 0
+
+
+def size_classes(counts: Sequence[int], ratio: float) -> list[tuple[int, int, int]]:
+    """Size classes of scenes with token counts `counts` (host ints, ``[B]``): in the stable
+    ascending order of the counts, a new class starts when a count exceeds ``ratio`` x the
+    smallest of the current class. Returns ``(start, stop, largest count)`` per class, positions
+    in that order (``torch.argsort(counts, stable=True)`` gives the same order on any device).
+    The number of classes depends on the spread of scene sizes (about log(max / min) /
+    log(ratio)), not on B."""
+    order = sorted(range(len(counts)), key=counts.__getitem__)  # stable, as torch's argsort
+    sizes = [int(counts[i]) for i in order]
+    classes, start = [], 0
     for i in range(1, len(sizes) + 1):
         if i == len(sizes) or sizes[i] > ratio * max(sizes[start], 1):
-            groups.append(order[start:i])
+            classes.append((start, i, sizes[i - 1]))
             start = i
-    return groups
+    return classes
+
+
+def key_bias(valid: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """Additive attention key bias ``[S, m]``: 0 for real keys, ``-inf`` for padded ones, on
+    `valid`'s device."""
+    return torch.zeros(valid.shape, dtype=dtype, device=valid.device).masked_fill_(
+        ~valid, float("-inf"))
 
 
 def query_tiles(n_scene: int, n_token: int, tile_rows: int = TILE_ROWS) -> list[slice]:
     """Query ranges of a ``[n_scene, n_token (query), n_token (key)]`` pair grid, each covering
-    about ``tile_rows`` pairs (at least one query)."""
+    about ``tile_rows`` pairs (at least one query); ``tile_rows <= 0``: one tile."""
+    if tile_rows <= 0:
+        return [slice(0, n_token)]
     step = max(1, tile_rows // max(1, n_scene * n_token))
     return [slice(q, min(q + step, n_token)) for q in range(0, n_token, step)]
 
@@ -247,10 +276,10 @@ class FusionNet(nn.Module):
         self.proj_lane = _linear_norm_relu(d, d)
         self.proj_rpe_scene = _linear_norm_relu(d_rpe_in, d)
         self.fuse_scene = SymmetricFusion(n_layer, n_edge_update, d, n_head, dropout)
-        #: scenes whose token counts lie within this ratio share one fusion bucket
-        self.bucket_ratio = 1.15
-        #: pairs per query tile (see `query_tiles`)
-        self.tile_rows = TILE_ROWS
+        #: scenes whose token counts lie within this ratio share one fusion size class
+        self.bucket_ratio = BUCKET_RATIO
+        #: pairs per query tile (`query_tiles`); None: `default_tile_rows` of the device
+        self.tile_rows: int | None = None
 
     def forward(
         self,
@@ -259,34 +288,41 @@ class FusionNet(nn.Module):
         agent_mask: torch.Tensor,
         lane_mask: torch.Tensor,
         rpe: torch.Tensor,
+        token_counts: Sequence[int] | None = None,
     ) -> torch.Tensor:
+        """`token_counts`: real tokens (agents + lanes) per scene as host ints, when the caller
+        knows them; else they are read back here (one host sync)."""
         a = actors.shape[1]
         valid = torch.cat([agent_mask, lane_mask], dim=1)
         tokens = torch.cat([self.proj_actor(actors), self.proj_lane(lanes)], dim=1)
-        zero = torch.zeros((), dtype=tokens.dtype)
-        tokens = torch.where(valid[..., None], tokens, zero)
+        tokens = torch.where(valid[..., None], tokens, 0.0)
         b, n, d = tokens.shape
         c = rpe.shape[1]
-        # Pack each scene's real tokens first (order kept), so that a bucket of scenes can be
+        # Pack each scene's real tokens first (order kept), so that a class of scenes can be
         # cut to its own largest token count.
         order = torch.argsort((~valid).to(torch.int8), dim=1, stable=True)  # [B, N]
         packed = tokens.gather(1, order[..., None].expand(b, n, d))
         packed_valid = valid.gather(1, order)
         counts = valid.sum(dim=1)
+        host_counts = list(token_counts) if token_counts is not None else counts.tolist()
+        by_size = torch.argsort(counts, stable=True)  # the order `size_classes` uses
+        tile_rows = self.tile_rows if self.tile_rows is not None else default_tile_rows(
+            tokens.device)
         fused = packed.new_zeros(b, n, d)
-        for idx in size_buckets(counts, self.bucket_ratio):  # a few size classes, not samples
-            m = int(counts[idx].max())
+        # a few size classes, not samples; every shape here is known on the host (no syncs)
+        for start, stop, m in size_classes(host_counts, self.bucket_ratio):
+            idx = by_size[start:stop]
             v = packed_valid[idx, :m]  # [S, m]
             o = order[idx, :m]
-            s = len(idx)
-            # rpe[b, c, key, query] -> query-major grid [S, query, key, c] of this bucket
+            s = stop - start
+            # rpe[b, c, key, query] -> query-major grid [S, query, key, c] of this class
             grid = rpe[idx].gather(2, o[:, None, :, None].expand(s, c, m, rpe.shape[3]))
             grid = grid.gather(3, o[:, None, None, :].expand(s, c, m, m)).permute(0, 3, 2, 1)
             pair = v[:, :, None, None] & v[:, None, :, None]
-            grid = torch.where(pair, grid.to(tokens.dtype), zero)
-            tiles = query_tiles(s, m, self.tile_rows)
+            grid = torch.where(pair, grid.to(tokens.dtype), 0.0)
+            tiles = query_tiles(s, m, tile_rows)
             edges = [self.proj_rpe_scene(grid[:, t]) for t in tiles]
-            key_bias = torch.zeros(v.shape, dtype=tokens.dtype).masked_fill(~v, float("-inf"))
-            fused[idx, :m] = self.fuse_scene(packed[idx, :m], edges, key_bias[:, None, None], tiles)
+            bias = key_bias(v, tokens.dtype)[:, None, None]
+            fused[idx, :m] = self.fuse_scene(packed[idx, :m], edges, bias, tiles)
         out = torch.zeros_like(fused).scatter(1, order[..., None].expand(b, n, d), fused)
         return out[:, :a]

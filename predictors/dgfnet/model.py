@@ -4,8 +4,9 @@ Data flow (full model): agent-centric actor/lane encoders → fusion transformer
 actor/lane encoders (X, M̂) → SC interaction (X̂); first-stage decoder on X̂ → difficulty masker →
 future encoder (F̂); FFI: Â attends F̂, then M̂ (Ô); final decoder on ``[Ô; X̂]``.
 
-Everything is batched over samples with masks: encoders run on the real rows only and are
-scattered into zero-padded ``[B, A, d]`` / ``[B, L, d]`` slots; attention masks exclude padded
+Everything is batched over samples with masks: encoders run on the real rows only (gathered by
+index, their number read back once per forward: the only host sync) and are scattered into
+zero-padded ``[B, A, d]`` / ``[B, L, d]`` slots; attention masks exclude padded
 keys; the fusion transformer works on size classes of packed scenes in cache-sized query tiles
 (`trajbench.predictors.dgfnet.fusion`).
 """
@@ -19,7 +20,7 @@ from tensordict import TensorDict
 from torch import nn
 
 from trajbench.forecast import Forecast, Predictor
-from trajbench.losses import DGFNetLossConfig, dgfnet_loss
+from trajbench.losses import DGFNetLossConfig, RatioLoss, dgfnet_loss_terms
 from trajbench.precision import at_least_fp32
 from trajbench.predictors.modules import ActorEncoder
 
@@ -32,12 +33,26 @@ from .fusion import FusionLayer, FusionNet
 FOCAL = 3
 
 
-def _encode_rows(encoder: nn.Module, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Run `encoder` on the real rows ``x[mask]`` and scatter into zero-padded ``[B, S, d]``."""
-    feats = encoder(x[mask])
-    out = feats.new_zeros(mask.shape + feats.shape[1:])
-    out[mask] = feats
-    return out
+def real_rows(mask: torch.Tensor, n: int) -> torch.Tensor:
+    """Flat indices ``[n]`` of the True entries of ``mask [B, S]`` in row-major order (what
+    ``x[mask]`` selects), with `n` (their number) known on the host: no host sync."""
+    return torch.argsort((~mask).flatten().to(torch.int8), stable=True)[:n]
+
+
+def _encode_rows(encoder: nn.Module, x: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+    """Run `encoder` on the real rows of ``x [B, S, ...]`` (flat indices `rows`, `real_rows`)
+    and scatter them into zero-padded ``[B, S, d]``."""
+    b, s = x.shape[:2]
+    feats = encoder(x.flatten(0, 1)[rows])
+    out = feats.new_zeros((b * s,) + feats.shape[1:])
+    return out.index_copy(0, rows, feats).view((b, s) + feats.shape[1:])
+
+
+def real_counts(agent_mask: torch.Tensor, lane_mask: torch.Tensor) -> tuple[list[int], list[int]]:
+    """Real agents and lanes per scene as host ints: one host sync for both."""
+    b = agent_mask.shape[0]
+    counts = torch.cat([agent_mask.sum(dim=1), lane_mask.sum(dim=1)]).tolist()
+    return counts[:b], counts[b:]
 
 
 class DGFNet(Predictor):
@@ -81,6 +96,8 @@ class DGFNet(Predictor):
                 cfg.n_scene_head,
                 cfg.dropout,
             )
+            self.ac_am_fusion.tile_rows = cfg.tile_rows
+            self.ac_am_fusion.bucket_ratio = cfg.bucket_ratio
             for layer in self.ac_am_fusion.fuse_scene.fusion:
                 cast(FusionLayer, layer).checkpoint_tiles = cfg.checkpoint_fusion
         if cfg.scene_branch:
@@ -113,13 +130,20 @@ class DGFNet(Predictor):
         scene_agents: torch.Tensor | None = None
         lanes_sc: torch.Tensor | None = None
         future: torch.Tensor | None = None
+        # the one host sync of a forward pass: every other shape follows from these counts
+        n_agents, n_lanes = real_counts(agent_mask, lane_mask)
+        agent_rows = real_rows(agent_mask, sum(n_agents))
+        lane_rows = real_rows(lane_mask, sum(n_lanes))
         if cfg.agent_branch:
-            actors = _encode_rows(self.actor_net_ac, batch["agents", "history"], agent_mask)
-            lanes = _encode_rows(self.lane_net_ac, batch["lanes", "features"], lane_mask)
-            agent_ac = self.ac_am_fusion(actors, lanes, agent_mask, lane_mask, batch["rpe"])
+            actors = _encode_rows(self.actor_net_ac, batch["agents", "history"], agent_rows)
+            lanes = _encode_rows(self.lane_net_ac, batch["lanes", "features"], lane_rows)
+            tokens = [na + nl for na, nl in zip(n_agents, n_lanes, strict=True)]
+            agent_ac = self.ac_am_fusion(actors, lanes, agent_mask, lane_mask, batch["rpe"],
+                                         token_counts=tokens)
         if cfg.scene_branch:
-            actors_sc = _encode_rows(self.actor_net_sc, batch["agents", "history_sc"], agent_mask)
-            lanes_sc = _encode_rows(self.lane_net_sc, batch["lanes", "features_sc"], lane_mask)
+            actors_sc = _encode_rows(self.actor_net_sc, batch["agents", "history_sc"],
+                                     agent_rows)
+            lanes_sc = _encode_rows(self.lane_net_sc, batch["lanes", "features_sc"], lane_rows)
             scene_agents = self.interaction_module_sc_am(actors_sc, lanes_sc, agent_mask, lane_mask)
         if cfg.first_stage:
             first = self.trajectory_decoder_fe(scene_agents)
@@ -150,19 +174,26 @@ class DGFNet(Predictor):
 
     def loss(self, forecast: Forecast, batch: TensorDict) -> dict[str, torch.Tensor]:
         """The reference loss (`trajbench.losses.dgfnet_loss`) over the real agents."""
-        mask = batch["agents", "mask"].bool()
+        return self.loss_terms(forecast, batch).combine()
+
+    def loss_terms(self, forecast: Forecast, batch: TensorDict) -> RatioLoss:
+        """The reference loss as numerators and denominators (`trajbench.losses.RatioLoss`),
+        over the real agents of the padded batch (flattened to ``[B * A, ...]`` rows, padded
+        rows left out by mask: no host sync)."""
+        mask = batch["agents", "mask"].bool().flatten()
         # the loss in fp32 when the forward ran under bf16 autocast (no-ops for fp32 / fp64)
         probs, trajs = at_least_fp32(forecast.probs), at_least_fp32(forecast.trajs)
         first = forecast.extras.get("first_stage")
-        first = None if first is None else at_least_fp32(first)
-        return dgfnet_loss(
-            probs[mask],
-            trajs[mask],
-            None if first is None else first[mask],
-            batch["agents", "future"][mask].to(trajs.dtype),
-            batch["agents", "future_mask"][mask].bool(),
-            is_focal=batch["agents", "category"][mask] == FOCAL
+        first = None if first is None else at_least_fp32(first).flatten(0, 1)
+        return dgfnet_loss_terms(
+            probs.flatten(0, 1),
+            trajs.flatten(0, 1),
+            first,
+            batch["agents", "future"].flatten(0, 1).to(trajs.dtype),
+            batch["agents", "future_mask"].flatten(0, 1).bool(),
+            is_focal=batch["agents", "category"].flatten(0, 1) == FOCAL
             if ("agents", "category") in batch.keys(include_nested=True)
             else None,
             config=self.loss_config,
+            rows=mask,
         )
