@@ -15,7 +15,11 @@ frame for the `Forecast`.
 
 Batching. Real actors and lane nodes of all samples are flattened into one set (padded slots are
 dropped before any layer); lane-graph edges and interaction pairs are remapped into that set, so
-every aggregation is one ``index_add_`` and no padded slot can reach a real output.
+every aggregation is one ``index_add_`` and no padded slot can reach a real output. Rows are
+selected by index tensors built on the device (`_rows`), never by boolean indexing: the real
+actors, nodes, edges and pairs are counted first and read back together, the one host sync of a
+forward pass. The loss leaves padded agents out by mask (no host sync) and keeps its batch-wide
+counts apart (`LaneGCN.loss_terms`, a `RatioLoss`) for DDP's global normalisation.
 """
 
 from __future__ import annotations
@@ -30,9 +34,10 @@ from torch import nn
 
 from trajbench.forecast import Forecast, Predictor
 from trajbench.losses import (
+    RatioLoss,
     last_valid_step,
-    max_margin_classification,
-    smooth_l1_regression,
+    max_margin_sum,
+    smooth_l1_sum,
     winner_take_all,
 )
 from trajbench.precision import at_least_fp32
@@ -271,25 +276,57 @@ def _remap(mask: torch.Tensor) -> torch.Tensor:
     return torch.where(flat, torch.cumsum(flat.long(), 0) - 1, -1)
 
 
-def _pairs(
+def _rows(mask: torch.Tensor, n: int) -> torch.Tensor:
+    """Flat indices ``[n]`` of ``mask``'s true entries in row-major order (what ``x[mask]`` and
+    ``nonzero`` select), with `n` (their number) known on the host: no host sync."""
+    cum = torch.cumsum(mask.reshape(-1).long(), 0)  # the k-th true entry: first cum >= k
+    return torch.searchsorted(cum, torch.arange(1, n + 1, device=mask.device))
+
+
+def _take(x: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+    """Rows `rows` (flat indices, `_rows`) of padded ``x [B, S, ...]``: ``[n, ...]``."""
+    return x.flatten(0, 1).index_select(0, rows)
+
+
+def _scatter(x: torch.Tensor, rows: torch.Tensor, b: int, s: int) -> torch.Tensor:
+    """Rows ``x [n, ...]`` into zero-padded ``[B, S, ...]`` at flat indices `rows`."""
+    out = x.new_zeros((b * s,) + x.shape[1:])
+    return out.index_copy(0, rows, x).view((b, s) + x.shape[1:])
+
+
+def _near(
     q_pos: torch.Tensor,
     q_mask: torch.Tensor,
     c_pos: torch.Tensor,
     c_mask: torch.Tensor,
     radius: float,
+) -> torch.Tensor:
+    """``[B, Q, C]`` bool: same-sample real pairs within `radius` (positions ``[B, Q, 2]`` /
+    ``[B, C, 2]`` in the scene frame, masks ``[B, Q]`` / ``[B, C]``)."""
+    d = torch.cdist(q_pos, c_pos, compute_mode="donot_use_mm_for_euclid_dist")
+    return (d <= radius) & q_mask[:, :, None] & c_mask[:, None, :]
+
+
+def _pairs(
+    near: torch.Tensor,
+    n: int,
+    q_pos: torch.Tensor,
+    c_pos: torch.Tensor,
     q_map: torch.Tensor,
     c_map: torch.Tensor,
 ) -> Pairs:
-    """``(query rows, context rows, p_q - p_c)`` of same-sample pairs within `radius`.
+    """``(query rows, context rows, p_q - p_c)`` of the `n` pairs of ``near [B, Q, C]`` (`_near`),
+    in row-major order.
 
-    ``q_pos [B, Q, 2]`` / ``c_pos [B, C, 2]`` scene-frame positions with masks ``[B, Q]`` /
-    ``[B, C]``; ``q_map`` / ``c_map`` map flat padded slots to compacted rows (`_remap`).
+    ``q_pos [B, Q, 2]`` / ``c_pos [B, C, 2]`` scene-frame positions; ``q_map`` / ``c_map`` map
+    flat padded slots to compacted rows (`_remap`).
     """
-    d = torch.cdist(q_pos, c_pos, compute_mode="donot_use_mm_for_euclid_dist")
-    ok = (d <= radius) & q_mask[:, :, None] & c_mask[:, None, :]
-    b, i, j = ok.nonzero(as_tuple=True)
-    rel = q_pos[b, i] - c_pos[b, j]
-    return q_map[b * q_pos.shape[1] + i], c_map[b * c_pos.shape[1] + j], rel
+    q, c = near.shape[1:]
+    flat = _rows(near, n)
+    qf = flat // c  # flat query slot b * Q + i
+    cf = flat // (q * c) * c + flat % c  # flat context slot b * C + j
+    rel = _take(q_pos, qf) - _take(c_pos, cf)
+    return q_map[qf], c_map[cf], rel
 
 
 class LaneGCN(Predictor):
@@ -340,18 +377,23 @@ class LaneGCN(Predictor):
         disp = torch.cat([torch.zeros_like(pos[:, :1]), (pos[:, 1:] - pos[:, :-1]) * both], 1)
         return torch.cat([disp.transpose(1, 2), run[:, None]], dim=1)
 
-    def _graph(self, batch: TensorDict, nodes_per_sample: int, node_map: torch.Tensor) -> Graph:
-        """Edges of all relations as (destination rows, rows into the ``[N * (1 + R)]`` table)."""
-        dst, src = [], []
+    def _edges(self, batch: TensorDict, nodes_per_sample: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Edges of all relations, padded: ``([M, 3], [M] bool)``, rows ``(u, v, relation id)``
+        with ``u``, ``v`` flat padded node slots, and whether the edge is real."""
+        table, real = [], []
         for r, rel in enumerate(self.relations, start=1):
-            edges = batch["lane_graph", rel]
-            mask = batch["lane_graph", f"{rel}_mask"].bool()
+            edges = batch["lane_graph", rel]  # [B, E, 2]
             base = torch.arange(len(edges), device=edges.device)[:, None] * nodes_per_sample
-            u = node_map[(edges[..., 0] + base)[mask]]
-            v = node_map[(edges[..., 1] + base)[mask]]
-            dst.append(u)
-            src.append(v * (1 + len(self.relations)) + r)
-        return torch.cat(dst), torch.cat(src)
+            ids = torch.full_like(edges[..., :1], r)
+            table.append(torch.cat([edges + base[..., None], ids], dim=-1).flatten(0, 1))
+            real.append(batch["lane_graph", f"{rel}_mask"].bool().flatten())
+        return torch.cat(table), torch.cat(real)
+
+    def _graph(self, table: torch.Tensor, rows: torch.Tensor, node_map: torch.Tensor) -> Graph:
+        """Real edges `rows` of `table` (`_edges`) as (destination rows, rows into the
+        ``[N * (1 + R)]`` table of per-relation projections)."""
+        u, v, r = table.index_select(0, rows).unbind(-1)
+        return node_map[u], node_map[v] * (1 + len(self.relations)) + r
 
     def forward(self, batch: TensorDict) -> Forecast:
         cfg = self.config
@@ -359,8 +401,6 @@ class LaneGCN(Predictor):
         a_mask = agents["mask"].bool()
         b, a = a_mask.shape
         a_ctrs = agents["ctrs"]
-        cos, sin = _unit(agents["vecs"][a_mask])
-        actors = self.actor_net(self.actor_input(agents["history"][a_mask], cos, sin))
 
         feats = lanes["features"]  # [B, L, P, C] lane-local
         p = feats.shape[2]
@@ -370,27 +410,36 @@ class LaneGCN(Predictor):
         n_vec = _rotate(feats[..., 2:4], lc, ls).flatten(1, 2)
         n_meta = feats[..., 4 : 4 + cfg.n_lane_meta].flatten(1, 2)
         n_mask = lanes["mask"].bool()[:, :, None].expand(-1, -1, p).flatten(1, 2)
+        edges, e_mask = self._edges(batch, n_mask.shape[1])
+        near = (
+            _near(n_pos, n_mask, a_ctrs, a_mask, cfg.actor2map_dist),  # A2M: nodes ← actors
+            _near(a_ctrs, a_mask, n_pos, n_mask, cfg.map2actor_dist),  # M2A: actors ← nodes
+            _near(a_ctrs, a_mask, a_ctrs, a_mask, cfg.actor2actor_dist),  # A2A
+        )
+        # the one host sync of a forward pass: every other size follows from these counts
+        counts = torch.stack([m.sum() for m in (a_mask, n_mask, e_mask, *near)]).tolist()
+        n_actors, n_nodes, n_edges, *n_pairs = counts
+        a_rows, n_rows = _rows(a_mask, n_actors), _rows(n_mask, n_nodes)
         n_map, a_map = _remap(n_mask), _remap(a_mask)
-        graph = self._graph(batch, n_mask.shape[1], n_map)
+        graph = self._graph(edges, _rows(e_mask, n_edges), n_map)
 
-        nodes = self.map_net(n_pos[n_mask], n_vec[n_mask], graph)
-        pairs = _pairs(n_pos, n_mask, a_ctrs, a_mask, cfg.actor2map_dist, n_map, a_map)
-        nodes = self.a2m(nodes, n_meta[n_mask], actors, pairs)
+        cos, sin = _unit(_take(agents["vecs"], a_rows))
+        actors = self.actor_net(self.actor_input(_take(agents["history"], a_rows), cos, sin))
+        nodes = self.map_net(_take(n_pos, n_rows), _take(n_vec, n_rows), graph)
+        pairs = _pairs(near[0], n_pairs[0], n_pos, a_ctrs, n_map, a_map)
+        nodes = self.a2m(nodes, _take(n_meta, n_rows), actors, pairs)
         nodes = self.m2m(nodes, graph)
-        pairs = _pairs(a_ctrs, a_mask, n_pos, n_mask, cfg.map2actor_dist, a_map, n_map)
+        pairs = _pairs(near[1], n_pairs[1], a_ctrs, n_pos, a_map, n_map)
         actors = self.m2a(actors, nodes, pairs)
-        pairs = _pairs(a_ctrs, a_mask, a_ctrs, a_mask, cfg.actor2actor_dist, a_map, a_map)
+        pairs = _pairs(near[2], n_pairs[2], a_ctrs, a_ctrs, a_map, a_map)
         actors = self.a2a(actors, None, pairs)
 
         reg, scores = self.pred_net(actors)
         scores, order = scores.sort(dim=1, descending=True)
         reg = reg.gather(1, order[:, :, None, None].expand_as(reg))
         local = _rotate(reg, cos[:, None, None], sin[:, None, None], inverse=True)
-        k, t = reg.shape[1], reg.shape[2]
-        trajs = local.new_zeros(b, a, k, t, 2)
-        trajs[a_mask] = local
-        logits = scores.new_zeros(b, a, k)
-        logits[a_mask] = scores
+        trajs = _scatter(local, a_rows, b, a)
+        logits = _scatter(scores, a_rows, b, a)
         # softmax over modes in fp32 under bf16 autocast (CPU autocast would run it in bf16);
         # a no-op in fp32. Padded slots: uniform
         probs = torch.softmax(at_least_fp32(logits), dim=-1)
@@ -398,14 +447,45 @@ class LaneGCN(Predictor):
 
     def loss(self, forecast: Forecast, batch: TensorDict) -> dict[str, torch.Tensor]:
         """LaneGCN's loss over the real agents with any valid future step (config docstring)."""
-        mask = batch["agents", "mask"].bool()
-        cos, sin = _unit(batch["agents", "vecs"][mask])
-        valid = batch["agents", "future_mask"][mask].bool()
+        return self.loss_terms(forecast, batch).combine()
+
+    def loss_terms(self, forecast: Forecast, batch: TensorDict) -> RatioLoss:
+        """`loss` as numerators and batch-wide counts (`lanegcn_loss_terms`), over the agents
+        of the padded batch flattened to ``[B * A]`` rows, padded rows left out by mask (no host
+        sync). Both terms in scene-frame orientation."""
+        mask = batch["agents", "mask"].bool().flatten()
+        cos, sin = _unit(batch["agents", "vecs"].flatten(0, 1))
+        valid = batch["agents", "future_mask"].flatten(0, 1).bool()
         # the loss in fp32 when the forward ran under bf16 autocast (no-ops for fp32 / fp64)
         trajs, scores = at_least_fp32(forecast.trajs), at_least_fp32(forecast.extras["scores"])
-        traj = _rotate(trajs[mask], cos[:, None, None], sin[:, None, None])
-        gt = _rotate(batch["agents", "future"][mask].to(traj.dtype), cos[:, None], sin[:, None])
-        return lanegcn_loss(scores[mask], traj, gt, valid, self.config)
+        traj = _rotate(trajs.flatten(0, 1), cos[:, None, None], sin[:, None, None])
+        future = batch["agents", "future"].flatten(0, 1).to(traj.dtype)
+        gt = _rotate(future, cos[:, None], sin[:, None])
+        return lanegcn_loss_terms(scores.flatten(0, 1), traj, gt, valid, self.config, rows=mask)
+
+
+def lanegcn_loss_terms(
+    scores: torch.Tensor,
+    trajs: torch.Tensor,
+    gt: torch.Tensor,
+    valid: torch.Tensor,
+    config: LaneGCNConfig,
+    rows: torch.Tensor | None = None,
+) -> RatioLoss:
+    """`lanegcn_loss` as a `RatioLoss`: terms ``reg_loss`` (smooth-L1 sum / valid steps) and
+    ``cls_loss`` (hinge sum / violating terms), weighted.
+
+    ``rows [N]`` bool: the rows that are agents (default: all); they, and agents with no valid
+    step, are left out by masks, never by indexing (no host sync; zero gradients there).
+    """
+    last, usable = last_valid_step(valid)
+    keep = usable if rows is None else usable & rows.bool()
+    best, dist = winner_take_all(trajs, gt, last)
+    reg = smooth_l1_sum(trajs, best, gt, valid & keep[:, None])
+    cls = max_margin_sum(
+        scores, dist, best, config.cls_th, config.cls_ignore, config.margin, rows=keep
+    )
+    return RatioLoss((("reg_loss", config.reg_coef, *reg), ("cls_loss", config.cls_coef, *cls)))
 
 
 def lanegcn_loss(
@@ -415,15 +495,9 @@ def lanegcn_loss(
     valid: torch.Tensor,
     config: LaneGCNConfig,
 ) -> dict[str, torch.Tensor]:
-    """Max-margin on raw scores ``[N, K]`` + smooth-L1 of ``[N, K, T, 2]`` vs ``gt [N, T, 2]``."""
-    last, usable = last_valid_step(valid)
-    scores, trajs, gt, valid, last = (x[usable] for x in (scores, trajs, gt, valid, last))
-    best, dist = winner_take_all(trajs, gt, last)
-    reg = config.reg_coef * smooth_l1_regression(trajs, best, gt, valid)
-    cls = config.cls_coef * max_margin_classification(
-        scores, dist, best, config.cls_th, config.cls_ignore, config.margin
-    )
-    return {"reg_loss": reg, "cls_loss": cls, "loss": reg + cls}
+    """Max-margin on raw scores ``[N, K]`` + smooth-L1 of ``[N, K, T, 2]`` vs ``gt [N, T, 2]``
+    (``valid [N, T]``); agents with no valid step are skipped."""
+    return lanegcn_loss_terms(scores, trajs, gt, valid, config).combine()
 
 
 @PREDICTORS.register("lanegcn", config=LaneGCNConfig)

@@ -68,6 +68,8 @@ class Predictor(nn.Module):
     Subclasses set ``config_class`` (a dataclass), ``layout`` ("av1" | "av2" | None for any),
     ``consumes`` (the batch keys the forward reads, e.g. ``("agents/history", "rpe")``), and
     implement `forward` (padded batch → `Forecast`) and `loss` (→ dict with a ``"loss"`` entry).
+    A predictor whose loss is a sum of batch-wide ratios may also implement ``loss_terms``
+    (→ `trajbench.losses.RatioLoss`): DDP then normalises it over the global batch.
     """
 
     config_class: ClassVar[type | None] = None

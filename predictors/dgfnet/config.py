@@ -35,6 +35,9 @@ class DGFNetConfig:
     #: fields that do not change the function (left out of the run id, `engine.runs`)
     runtime_fields: ClassVar[tuple[str, ...]] = ("checkpoint_fusion", "tile_rows",
                                                  "bucket_ratio")
+    #: runtime fields that were hashed before they were runtime fields: hashed at their
+    #: default, so that every run id made before stays the same
+    hashed_at_default: ClassVar[tuple[str, ...]] = ("checkpoint_fusion",)
 
     # inputs
     in_actor: int = 3

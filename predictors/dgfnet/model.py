@@ -59,15 +59,18 @@ class DGFNet(Predictor):
     """DGFNet (RA-L 2025) and its ablation rows; agent-local ``K = 6`` forecasts for all agents."""
 
     config_class = DGFNetConfig
-    consumes = (
-        "agents/history",
-        "agents/history_sc",
-        "agents/mask",
-        "lanes/features",
-        "lanes/features_sc",
-        "lanes/mask",
-        "rpe",
-    )
+
+    @property
+    def consumes(self) -> tuple[str, ...]:  # type: ignore[override]  # per instance
+        """The batch keys this row reads: the agent branch's inputs and the RPE only with
+        ``agent_branch``, the scene-centric ones only with ``scene_branch`` (a loader skips
+        the RPE for Scene-Base)."""
+        keys = ["agents/mask", "lanes/mask"]
+        if self.config.agent_branch:
+            keys += ["agents/history", "lanes/features", "rpe"]
+        if self.config.scene_branch:
+            keys += ["agents/history_sc", "lanes/features_sc"]
+        return tuple(sorted(keys))
 
     @property
     def layout(self) -> str | None:  # type: ignore[override]  # per instance, base: ClassVar

@@ -1,11 +1,13 @@
 """``torchrun`` with gloo, 2 CPU processes: completes, rank 0 writes, validation covers every
-scenario once, and the run equals a single-process emulation of DDP (per-rank losses, averaged
-gradients) step for step.
+scenario once, and the run is the same optimisation as one process on the same global batch
+(``--batch-size`` is global and the loss is normalised over both ranks): the same run id, the
+same logged loss at each of the 4 steps (rtol 1e-6; normalising per rank, as before, moved
+step 1 by 1e-2) and, after the 4 steps, the same weights to 1e-6.
 
-The 2-process run is *not* equal to a 1-process run with the same global batch: each rank's
-loss is normalised by its own agents / valid steps (the DGFNet loss pools the batch), and DDP
-averages the two gradients, while one process normalises over the whole batch. So the check
-compares against the mean of the two per-rank losses on the same initial weights.
+The weights hold to 1e-6 for all but a few elements: Adam's step ``m / sqrt(v)`` is about
+``+-lr`` whatever the gradient's size, so an element whose gradient is near zero at some step
+(summed in a different order on two ranks than in one process) may step the other way. Those
+are at most 0.5 % of the elements, each within ``3 * sum(lr)`` (Adam's largest step).
 """
 
 from __future__ import annotations
@@ -19,11 +21,11 @@ from pathlib import Path
 import torch
 from conftest import python_cmd, train_args
 
+from trajbench.cli import main
 from trajbench.data.batch import SceneDataset, collate_scenes
 from trajbench.engine.data import epoch_batches
 from trajbench.engine.loop import seed_everything
 from trajbench.engine.runs import RunSpec, build_predictor, load_checkpoint, read_config
-from trajbench.engine.schedule import PolylineLR
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -34,48 +36,22 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _emulate(spec: RunSpec, cache: Path) -> tuple[list[float], dict[str, torch.Tensor], set]:
-    """Single-process DDP emulation: step losses (mean over ranks), the final weights and the
-    names of the parameters whose gradient is only rounding noise (below 1e-7 at every step:
-    e.g. the last classifier bias, which shifts all mode logits alike and so cannot change the
-    softmax; Adam blows such noise up to steps of about lr, which no emulation can match)."""
+def _noise_only(spec: RunSpec, cache: Path) -> set[str]:
+    """Names of the parameters whose gradient on the first batch is only rounding noise (below
+    1e-7: e.g. the last classifier bias, which shifts all mode logits alike and so cannot change
+    the softmax). Adam turns such noise into steps of about lr, different in every summation
+    order, so no two runs can match them."""
     seed_everything(spec.seed)
     model = build_predictor(spec.predictor, spec.predictor_config)
     model.train()
-    lr_at = PolylineLR(tuple(spec.lr["milestones"]), tuple(spec.lr["values"]))
-    opt = torch.optim.Adam(model.parameters(), lr=lr_at(0))
     data = SceneDataset(cache, mirror_mode=spec.mirror, mirror_prob=spec.mirror_prob,
                         seed=spec.seed)
-    world, losses = spec.world_size, []
-    named = list(model.named_parameters())
-    params = [p for _, p in named]
-    peak = [0.0] * len(params)
-    for epoch in range(spec.epochs):
-        for group in opt.param_groups:
-            group["lr"] = lr_at(epoch)
-        data.set_epoch(epoch)
-        shards = [epoch_batches(len(data), spec.batch_size, spec.seed, epoch, world, r)
-                  for r in range(world)]
-        for step in range(len(shards[0])):
-            grads, step_loss = [None] * len(params), 0.0
-            for r in range(world):
-                batch = collate_scenes([data[i] for i in shards[r][step]])
-                loss = model.loss(model(batch), batch)["loss"]
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                step_loss += float(loss.detach()) / world
-                for i, p in enumerate(params):
-                    if p.grad is not None:
-                        g = p.grad.detach().clone()
-                        grads[i] = g if grads[i] is None else grads[i] + g
-            for i, (p, g) in enumerate(zip(params, grads, strict=True)):
-                p.grad = None if g is None else g / world
-                if g is not None:
-                    peak[i] = max(peak[i], float(p.grad.abs().max()))
-            opt.step()
-            losses.append(step_loss)
-    noise = {name for (name, _), g in zip(named, peak, strict=True) if g < 1e-7}
-    return losses, model.state_dict(), noise
+    data.set_epoch(0)
+    batch = collate_scenes([data[i] for i in epoch_batches(len(data), spec.batch_size,
+                                                             spec.seed, 0)[0]])
+    model.loss(model(batch), batch)["loss"].backward()
+    return {name for name, p in model.named_parameters()
+            if p.grad is None or float(p.grad.abs().max()) < 1e-7}
 
 
 def test_torchrun_two_processes(engine_data, workdir):
@@ -103,14 +79,30 @@ def test_torchrun_two_processes(engine_data, workdir):
     metrics = json.loads((run_dir / "metrics.json").read_text())
     assert metrics["final"]["n"] == 4
 
+    assert main(train_args(engine_data, workdir, "one", epochs=2, batch=4,
+                           extra=("--set", "dropout=0"))) == 0
+    one_config = read_config(workdir / "one")
+    assert one_config["spec"]["world_size"] == 1
+    assert one_config["run_id"] == config["run_id"]  # the world size is not in the id
+    one_lines = [json.loads(x) for x in (workdir / "one" / "log.jsonl").read_text().splitlines()]
+    logged = [x["loss"] for x in lines if x["kind"] == "step"]
+    torch.testing.assert_close(torch.tensor(logged),
+                               torch.tensor([x["loss"] for x in one_lines if x["kind"] == "step"]),
+                               rtol=1e-6, atol=1e-6)
+
     caches = list((workdir / "cache").glob("av1-train-*"))
     assert len(caches) == 1
-    losses, weights, noise = _emulate(spec, caches[0])
-    logged = [x["loss"] for x in lines if x["kind"] == "step"]
-    torch.testing.assert_close(torch.tensor(logged), torch.tensor(losses), rtol=1e-5, atol=1e-6)
-    trained = load_checkpoint(run_dir / "last.pt")["model"]
-    assert len(noise) < 0.05 * len(weights), noise
-    for key, value in weights.items():
-        if key in noise:
+    noise = _noise_only(spec, caches[0])
+    two = load_checkpoint(run_dir / "last.pt")["model"]
+    one = load_checkpoint(workdir / "one" / "last.pt")["model"]
+    assert len(noise) < 0.05 * len(one), noise
+    bound = 3 * sum(x["lr"] for x in one_lines if x["kind"] == "step")
+    flipped, total = 0, 0
+    for key, value in one.items():
+        if key in noise or not value.is_floating_point():
             continue
-        torch.testing.assert_close(trained[key], value, rtol=1e-4, atol=1e-5, msg=key)
+        gap = (two[key] - value).abs()
+        assert float(gap.max()) <= bound, (key, float(gap.max()), bound)
+        flipped += int((gap > 1e-6).sum())
+        total += gap.numel()
+    assert flipped <= 0.005 * total, f"{flipped} of {total} weights differ by more than 1e-6"

@@ -161,27 +161,214 @@ def test_a_table_planned_in_bf16_gets_its_own_jobs_and_the_scale_names_its_file(
 
     source = DataSource("synthetic", synthetic_av1_root, {"map_radius": 30.0})
     spec, scale = load_table("ablation"), SCALES["smoke"]
-    fp32 = plan(spec, source, scale, tmp_path)
+    fp32 = plan(spec, source, scale, tmp_path, device="cpu")
     assert [j.id for j in plan(spec, source, scale, tmp_path, precision="fp32")] == \
         [j.id for j in fp32]
-    bf16 = plan(spec, source, scale, tmp_path, precision="bf16")
+    bf16 = plan(spec, source, scale, tmp_path, precision="bf16", device="cpu")
     assert not {j.id for j in bf16} & {j.id for j in fp32}
     for job in bf16:
-        assert job.evaluation.precision == "bf16"
+        assert job.evaluation.precision == "bf16" and job.precision == "bf16"
         assert job.training is None or job.training.precision == "bf16"
         if job.training is not None:  # the folder name holds the id of what runs
             assert job.id == run_hash(resolve_train(job.training, 1))
-    with pytest.raises(ValueError, match="concrete precision"):
-        plan(spec, source, scale, tmp_path, precision="auto")
+    # auto is carried as asked; the ids are those of what it resolves to on the target (here
+    # the patched bf16 CPU)
+    auto = plan(spec, source, scale, tmp_path, precision="auto", device="cpu")
+    assert [j.id for j in auto] == [j.id for j in bf16]
+    assert all(j.evaluation.precision == "auto" and j.precision == "bf16" for j in auto)
+    assert all(j.training is None or j.training.precision == "auto" for j in auto)
+    with pytest.raises(ValueError, match="unknown precision 'fp16'"):
+        plan(spec, source, scale, tmp_path, precision="fp16")
     # smoke's own precision is auto: bf16 on this (patched) CPU, under the plain file name; a
     # precision other than the scale's gets its own file
-    assert ReproduceSetup().run_precision == "bf16"
+    assert ReproduceSetup().planned_precision == "bf16"
+    assert ReproduceSetup().requested_precision == "auto"
     assert ReproduceSetup().stem("ablation") == "ablation-synthetic-smoke"
     assert ReproduceSetup(precision="bf16").stem("ablation") == "ablation-synthetic-smoke"
     assert ReproduceSetup(precision="fp32").stem("ablation") == "ablation-synthetic-smoke-fp32"
-    assert ReproduceSetup(precision="auto").run_precision == "bf16"  # this (patched) CPU has it
+    assert ReproduceSetup(precision="tf32").stem("ablation") == "ablation-synthetic-smoke-tf32"
+    assert ReproduceSetup(precision="auto").planned_precision == "bf16"  # the patched CPU
     paper = ReproduceSetup(scale=SCALES["paper"])
-    assert paper.run_precision == "fp32" and paper.stem("ablation") == "ablation-synthetic-paper"
+    assert paper.planned_precision == "fp32" and paper.stem("ablation") == \
+        "ablation-synthetic-paper"
     assert ReproduceSetup(scale=SCALES["paper"], precision="bf16").stem("ablation") == \
         "ablation-synthetic-paper-bf16"
+    assert ReproduceSetup(scale=SCALES["paper"], precision="tf32").stem("ablation") == \
+        "ablation-synthetic-paper-tf32"
     assert _precision_note("fp32") == "fp32" and _precision_note("bf16").startswith("bf16 (")
+    assert _precision_note("tf32").startswith("tf32 (TF32 matmuls")
+
+
+# ----------------------------------------------------------------------------- CUDA, TF32
+
+
+@pytest.fixture
+def fake_gpu(monkeypatch):
+    """``fake_gpu(capability)``: this process sees one CUDA device of that compute capability
+    (only queried, never computed on)."""
+    def install(capability: tuple[int, int], count: int = 1) -> None:
+        monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+        monkeypatch.setattr(torch.cuda, "device_count", lambda: count)
+        monkeypatch.setattr(torch.cuda, "get_device_capability", lambda device=None: capability)
+        monkeypatch.setattr(torch.cuda, "is_bf16_supported",
+                            lambda including_emulation=True: capability >= (8, 0))
+        monkeypatch.setattr(torch.cuda, "get_device_name", lambda device=None: "Fake GPU")
+        monkeypatch.setattr(P, "_warned", set())
+    return install
+
+
+@pytest.fixture
+def no_gpu(monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 0)
+
+
+def test_the_precision_names():
+    assert P.PRECISIONS == ("fp32", "tf32", "bf16", "auto")
+    assert P.CONCRETE == ("fp32", "tf32", "bf16")
+
+
+def test_auto_on_cuda_is_bf16_from_ampere_on(fake_gpu, no_bf16_cpu, capsys):
+    for capability, expected in (((7, 0), "fp32"), ((7, 5), "fp32"), ((8, 0), "bf16"),
+                                 ((8, 6), "bf16"), ((9, 0), "bf16")):
+        fake_gpu(capability)
+        assert P.resolve("auto", "cuda") == expected, capability
+        assert P.resolve("auto", "cuda:0") == expected, capability
+        assert P.resolve("auto", "auto") == expected, capability  # auto device: CUDA here
+        assert P.resolve("auto", "cpu") == "fp32"  # the CPU rule is unchanged
+    fake_gpu((7, 0))
+    assert P.resolve("bf16", "cuda") == "bf16"
+    assert "warning: --precision bf16 on hardware without bf16 (Fake GPU, compute " \
+        "capability 7.0)" in capsys.readouterr().err
+
+
+def test_tf32_is_kept_everywhere_and_notes_where_it_is_fp32(fake_gpu, no_gpu, capsys,
+                                                             monkeypatch):
+    monkeypatch.setattr(P, "_warned", set())
+    assert P.resolve("tf32", "cpu") == "tf32"
+    assert P.resolve("tf32", "cpu") == "tf32"
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "tf32 on cpu runs exactly the fp32 arithmetic" in err
+    assert P.resolve("tf32", "cpu", warn=False) == "tf32"
+    fake_gpu((8, 0))
+    assert P.resolve("tf32", "cuda") == "tf32" and capsys.readouterr().err == ""
+    fake_gpu((7, 0))
+    assert P.resolve("tf32", "cuda") == "tf32"
+    assert "on a GPU older than Ampere" in capsys.readouterr().err
+
+
+def test_resolve_for_target(fake_gpu, no_gpu, bf16_cpu):
+    # a CUDA target this host does not have: auto is assumed bf16, and the assumption is said
+    assert P.resolve_for_target("auto", "cuda") == "bf16"
+    assert P.resolve_for_target("auto", "cuda:3") == "bf16"
+    note = P.target_assumption("auto", "cuda")
+    assert note is not None and note.startswith("--device cuda is planned on a host without") \
+        and "taken as bf16" in note
+    for precision in ("fp32", "tf32", "bf16"):
+        assert P.resolve_for_target(precision, "cuda") == precision
+        assert P.target_assumption(precision, "cuda") is None
+    assert P.resolve_for_target("auto", "cpu") == "bf16"  # the (patched) AMX CPU: resolve
+    assert P.target_assumption("auto", "auto") is None  # auto is this host's device
+    fake_gpu((7, 5))  # where the device is present, it decides
+    assert P.resolve_for_target("auto", "cuda") == "fp32"
+    assert P.target_assumption("auto", "cuda") is None
+    assert P.resolve_for_target("auto", "cuda:1") == "bf16"  # one GPU here: cuda:1 is not
+    with pytest.raises(ValueError, match="unknown precision 'fp16'"):
+        P.resolve_for_target("fp16", "cuda")
+
+
+def _flags() -> tuple[bool, bool, str]:
+    return (torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32,
+            torch.get_float32_matmul_precision())
+
+
+@pytest.fixture
+def tf32_flags_restored():
+    """The process's TF32 flags as they were, whatever a test does with them."""
+    before = (torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32)
+    yield before
+    torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = before
+
+
+def test_autocast_switches_tf32_on_cuda_only_and_restores_it(tf32_flags_restored):
+    torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = False, True
+    before = _flags()
+    with P.autocast("tf32", torch.device("cuda", 0)):
+        assert _flags()[:2] == (True, True)
+    assert _flags() == before
+    with P.autocast("fp32", "cuda"):  # strict: cuDNN's TF32 default is switched off too
+        assert _flags()[:2] == (False, False)
+    assert _flags() == before
+    with pytest.raises(RuntimeError, match="inside"), P.autocast("tf32", "cuda:1"):
+        raise RuntimeError("inside")
+    assert _flags() == before  # restored on an exception too
+    # the CPU: nothing at all is touched (not even the float32 matmul precision)
+    torch.backends.cuda.matmul.allow_tf32 = True
+    before = _flags()
+    for precision in ("fp32", "tf32"):
+        context = P.autocast(precision, "cpu")
+        assert type(context).__name__ == "nullcontext"
+        with context:
+            assert _flags() == before
+    with P.tf32_flags("bf16", "cuda"), P.tf32_flags("tf32", "cpu"):
+        assert _flags() == before
+    with pytest.raises(ValueError, match="not a concrete precision: 'auto'"):
+        P.autocast("auto", "cpu")
+
+
+def test_tf32_flags_follow_the_newer_api_when_the_process_uses_it(tf32_flags_restored):
+    matmul, conv = torch.backends.cuda.matmul, torch.backends.cudnn.conv
+    if not hasattr(matmul, "fp32_precision"):
+        pytest.skip("this torch has the legacy allow_tf32 flags only")
+    saved = (matmul.fp32_precision, conv.fp32_precision)
+    try:
+        matmul.fp32_precision, conv.fp32_precision = "ieee", "tf32"
+        with P.tf32_flags("tf32", "cuda"):
+            assert (matmul.fp32_precision, conv.fp32_precision) == ("tf32", "tf32")
+        assert (matmul.fp32_precision, conv.fp32_precision) == ("ieee", "tf32")
+        matmul.fp32_precision = "tf32"  # a mix: torch refuses to read the legacy flags now
+        with pytest.raises(RuntimeError):
+            _ = matmul.allow_tf32
+        with P.tf32_flags("fp32", "cuda"):
+            assert (matmul.fp32_precision, conv.fp32_precision) == ("ieee", "ieee")
+        assert (matmul.fp32_precision, conv.fp32_precision) == ("tf32", "tf32")
+    finally:
+        matmul.fp32_precision, conv.fp32_precision = saved
+
+
+def test_tf32_gets_its_own_run_id_and_evaluation_id():
+    fp32, tf32, bf16 = (RunSpec(**SPEC, precision=p) for p in ("fp32", "tf32", "bf16"))
+    assert "precision" not in hashed_fields(fp32)
+    assert hashed_fields(tf32)["precision"] == "tf32"
+    assert len({run_hash(fp32), run_hash(tf32), run_hash(bf16)}) == 3
+    assert run_hash(fp32) == FP32_ID_BEFORE_PRECISIONS
+    assert evaluation_id("cv", {}, {}, "d", 0, "val", "tf32") not in {
+        evaluation_id("cv", {}, {}, "d", 0, "val"), evaluation_id("cv", {}, {}, "d", 0, "val",
+                                                                  "bf16")}
+
+
+def test_a_cuda_table_planned_on_a_cpu_host(synthetic_av1_root, tmp_path, no_gpu, no_bf16_cpu):
+    """``--device cuda`` planned without CUDA: the jobs carry cuda and auto; the ids assume an
+    Ampere GPU (bf16), unlike the same table planned for this CPU (fp32)."""
+    from trajbench.experiments.jobs import DataSource, plan
+    from trajbench.experiments.reproduce import ReproduceSetup
+    from trajbench.experiments.specs import SCALES, load_table
+
+    source = DataSource("synthetic", synthetic_av1_root, {"map_radius": 30.0})
+    spec, scale = load_table("tau"), SCALES["smoke"]
+    cuda = plan(spec, source, scale, tmp_path, precision="auto", device="cuda", workers=2)
+    here = plan(spec, source, scale, tmp_path, precision="auto", device="auto")
+    bf16 = plan(spec, source, scale, tmp_path, precision="bf16", device="cpu")
+    assert [j.id for j in cuda] == [j.id for j in bf16] != [j.id for j in here]
+    assert {j.precision for j in cuda} == {"bf16"} and {j.precision for j in here} == {"fp32"}
+    for job in cuda:
+        requests = [job.evaluation] + ([job.training] if job.training else [])
+        assert all((r.device, r.precision, r.workers) == ("cuda", "auto", 2) for r in requests)
+        # where it runs (this CPU), the job resolves auto for itself: fp32
+        if job.training is not None:
+            assert resolve_train(job.training, 1).precision == "fp32"
+    setup = ReproduceSetup(device="cuda")
+    assert setup.planned_precision == "bf16" and setup.stem("tau") == "tau-synthetic-smoke"
+    assert setup.assumption == P.target_assumption("auto", "cuda")
+    assert ReproduceSetup(device="cuda", precision="fp32").assumption is None
+    assert ReproduceSetup().assumption is None

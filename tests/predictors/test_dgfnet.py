@@ -160,3 +160,23 @@ def test_loss_weights_are_config_overrides():
     model = PREDICTORS.get("dgfnet").build(loss_reg_coef=0.6, loss_first_stage_coef=0.3)
     assert (model.loss_config.reg_coef, model.loss_config.first_stage_coef) == (0.6, 0.3)
     assert model.loss_config.cls_coef == 0.1
+
+
+@pytest.mark.parametrize(("tile_rows", "bucket_ratio"),
+                         [(0, 1.15), (1, 1.15), (64, 1.0), (8192, 1.5), (0, 4.0), (None, 1.15)])
+def test_tile_rows_and_bucket_ratio_do_not_change_the_function(tile_rows, bucket_ratio):
+    """The kernel-shape fields (left out of the run id) give the reference settings' outputs
+    and gradients to 1e-6, in train mode (dropout 0): per-query tiles, one tile per size
+    class, one size class per distinct token count (ratio 1) and a few coarse classes."""
+    batch = random_batch([(3, 9), (4, 7), (2, 12), (5, 30)], seed=4)
+    runs = []
+    for config in ({}, {"tile_rows": tile_rows, "bucket_ratio": bucket_ratio}):
+        torch.manual_seed(0)
+        model = PREDICTORS.get("dgfnet").build(DGFNetConfig(dropout=0.0, **config)).train()
+        runs.append(_fusion_run(model, batch, seed=5))
+    (out, grads), (ref_out, ref_grads) = runs[1], runs[0]
+    real = batch["agents", "mask"].bool()  # padded slots hold whatever the kernels left
+    torch.testing.assert_close(out[real], ref_out[real], atol=1e-6, rtol=1e-6)
+    assert grads.keys() == ref_grads.keys()
+    for name, grad in grads.items():
+        torch.testing.assert_close(grad, ref_grads[name], atol=1e-6, rtol=1e-6, msg=name)

@@ -11,6 +11,7 @@ import math
 
 import pytest
 import torch
+from virtual_device import virtual_device
 
 from trajbench.data.batch import SceneDataset, collate_scenes
 from trajbench.data.preprocess import preprocess
@@ -144,6 +145,29 @@ def test_no_interaction_pairs_still_runs(samples):
     with torch.no_grad():
         out = LaneGCN(cfg).eval()(collate_scenes(samples[:1]))
     assert torch.isfinite(out.trajs).all() and torch.isfinite(out.probs).all()
+
+
+def test_train_step_and_eval_forward_stay_within_the_host_sync_budget(samples):
+    """GPU-friendly: a training step (forward, loss, backward) makes at most 2 host syncs, an
+    eval forward at most 1 (the counts read back once), and no host tensor meets a device tensor
+    (`virtual_device` raises DeviceViolation). Small widths: the syncs do not depend on them."""
+    torch.manual_seed(0)
+    model = LaneGCN(LaneGCNConfig(n_actor=32, n_map=32)).train()
+    batch = collate_scenes(samples)  # scenes with different agent and lane counts
+    assert len(set(batch["agents", "mask"].sum(1).tolist())) > 1
+    with virtual_device() as mode:
+        model, batch = mode.tag(model), mode.tag(batch)
+        mode.reset()
+        out = model(batch)
+        model.loss(out, batch)["loss"].backward()
+        train = (len(mode.syncs), mode.report())
+        model.eval()
+        mode.reset()
+        with torch.no_grad():
+            model(batch)
+        evaluation = (len(mode.syncs), mode.report())
+    assert train[0] <= 2, train[1]
+    assert evaluation[0] <= 1, evaluation[1]
 
 
 def test_loss_uses_raw_scores_and_the_winning_mode():

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from trajbench.cli.options import parse_assignments
+from trajbench.cli.train import add_device_argument
 
 TABLE_COLUMNS = (("ADE", "ade"), ("FDE", "fde"), ("coll", "collision_rate"),
                  ("coll<1m", "collision_rate_distance"), ("log coll", "log_collision_rate"),
@@ -56,10 +57,13 @@ def _policy(args: argparse.Namespace) -> tuple[Any, dict[str, Any], dict[str, An
 
     if args.log_replay:
         return LogReplayPolicy(), {"policy": "log_replay"}, {}
+    from trajbench.engine.distributed import env_world, pick_device
+
+    device = pick_device(args.device, env_world()[2])
     if args.run:
         from trajbench.engine.runs import load_model
 
-        model, info = load_model(args.run, args.checkpoint, device=args.device)
+        model, info = load_model(args.run, args.checkpoint, device=device)
         spec = info.spec
         if args.predictor and args.predictor != spec.predictor:
             raise ValueError(f"--run {args.run} is a {spec.predictor} run, not "
@@ -82,7 +86,7 @@ def _policy(args: argparse.Namespace) -> tuple[Any, dict[str, Any], dict[str, An
                      "overrides": overrides}
         data = {}
     described["replan"] = args.replan
-    return PredictAndCommitPolicy(model, args.replan, device=args.device), described, data
+    return PredictAndCommitPolicy(model, args.replan, device=device), described, data
 
 
 def cmd_closed_loop(args: argparse.Namespace) -> int:
@@ -161,7 +165,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--collision", default="box", choices=("box", "distance"),
                    help="collision test used by the env's per-step infos (both are reported)")
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--device", default="cpu")
+    add_device_argument(p)
     p.add_argument("--threads", type=int)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_closed_loop)

@@ -14,7 +14,12 @@ from trajbench.cli.options import (
     parse_assignments,
     store_path,
 )
-from trajbench.cli.train import add_precision_argument
+from trajbench.cli.train import (
+    DETERMINISTIC_HELP,
+    add_device_argument,
+    add_precision_argument,
+    add_workers_argument,
+)
 from trajbench.engine.requests import EvalRequest
 
 _DEFAULTS = EvalRequest(out=Path(), run=Path())
@@ -30,7 +35,7 @@ def eval_request(args: argparse.Namespace) -> EvalRequest:
         overrides=parse_assignments(args.set, "--set"), limit=args.limit,
         cache=Path(args.cache) if args.cache else None, batch_size=args.batch_size,
         device=args.device, precision=args.precision, threads=args.threads,
-        progress=not args.no_progress)
+        workers=args.workers, deterministic=args.deterministic, progress=not args.no_progress)
 
 
 def eval_argv(request: EvalRequest) -> list[str]:
@@ -51,9 +56,12 @@ def eval_argv(request: EvalRequest) -> list[str]:
                                  ("--batch-size", r.batch_size, d.batch_size),
                                  ("--device", r.device, d.device),
                                  ("--precision", r.precision, d.precision),
-                                 ("--threads", r.threads, None)):
+                                 ("--threads", r.threads, None),
+                                 ("--workers", r.workers, None)):
         if value != default:
             argv += [flag, str(value)]
+    if r.deterministic:
+        argv.append("--deterministic")
     if not r.progress:
         argv.append("--no-progress")
     return argv
@@ -175,9 +183,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="output folder: predictions.parquet and metrics.json")
     p.add_argument("--cache", help="feature cache root (default: beside the run / output)")
     p.add_argument("--batch-size", type=int, default=_DEFAULTS.batch_size)
-    p.add_argument("--device", default=_DEFAULTS.device)
+    add_device_argument(p)
     add_precision_argument(p, "the forward passes (recorded in the provenance and metrics)")
     p.add_argument("--threads", type=int)
+    add_workers_argument(p)
+    p.add_argument("--deterministic", action="store_true", help=DETERMINISTIC_HELP)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_eval, to_request=eval_request)
 

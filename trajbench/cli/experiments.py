@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from trajbench.cli.options import add_option_argument, parse_assignments
-from trajbench.cli.train import add_precision_argument
+from trajbench.cli.train import add_device_argument, add_precision_argument, add_workers_argument
 
 
 def _setup(args: argparse.Namespace):
@@ -22,7 +22,8 @@ def _setup(args: argparse.Namespace):
         dataset=args.dataset, root=Path(args.root) if args.root else None,
         options=parse_assignments(args.option, "--option"), scale=scale, seeds=args.seeds,
         workdir=Path(args.workdir), results=Path(args.results) if args.results else None,
-        progress=not args.no_progress, precision=args.precision,
+        progress=not args.no_progress, precision=args.precision, device=args.device,
+        workers=args.workers,
     )
 
 
@@ -35,10 +36,14 @@ def _launcher(args: argparse.Namespace):
     return make_launcher(args.launcher, Path(args.workdir), options, wait=not args.no_wait)
 
 
-def _print_plan(requests: list) -> int:
+def _print_plan(requests: list, assumption: str | None = None) -> int:
+    """One command per request; what planning assumed about the target first, as a shell
+    comment (so that the output still runs as a script)."""
     from trajbench.cli.requests import command_line
 
     lines = [command_line(r) for r in requests]
+    if assumption:
+        print(f"# assumption: {assumption}")
     print("\n".join(lines) if lines else "# every run of this table is finished")
     return 0
 
@@ -56,7 +61,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         return 0
     setup = _setup(args)
     if args.plan or args.launcher == "plan":
-        return _print_plan(pending_requests(load_table(args.table), setup))
+        return _print_plan(pending_requests(load_table(args.table), setup), setup.assumption)
     launcher = None if args.aggregate else _launcher(args)
     _, md, _ = reproduce(args.table, setup, aggregate_only=args.aggregate, launcher=launcher)
     print(md.read_text())
@@ -70,7 +75,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     setup = _setup(args)
     if args.plan or args.launcher == "plan":
         spec = compare_spec(args.predictors, with_defaults=not args.no_defaults)
-        return _print_plan(pending_requests(spec, setup))
+        return _print_plan(pending_requests(spec, setup), setup.assumption)
     launcher = None if args.aggregate else _launcher(args)
     _, md, _ = compare(args.predictors, setup, with_defaults=not args.no_defaults,
                        launcher=launcher, aggregate_only=args.aggregate)
@@ -91,10 +96,15 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--train-scenes", type=int, help="override the synthetic train size")
     p.add_argument("--val-scenes", type=int, help="override the synthetic val size")
     add_precision_argument(p, "every training run and evaluation (default: the scale's: auto "
-                              "for smoke and small, fp32 for paper; auto is resolved on this "
-                              "machine when the table is planned; a bf16 run has its own run "
-                              "id, and its own results file where the scale's precision "
-                              "resolves to fp32)", default=None)
+                              "for smoke and small, fp32 for paper; the jobs carry it as asked "
+                              "and each resolves auto where it runs, while the run ids and "
+                              "folders are planned with what it resolves to on --device (a "
+                              "CUDA device this host lacks: bf16, said in the plan); a tf32 or "
+                              "bf16 run has its own run id, and its own results file where "
+                              "the scale's precision is planned to another one; the header "
+                              "states what ran)", default=None)
+    add_device_argument(p)
+    add_workers_argument(p)
     p.add_argument("--plan", action="store_true",
                    help="print one shell command per pending run instead of running "
                         "(same as --launcher plan)")

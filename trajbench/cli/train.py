@@ -15,7 +15,13 @@ from trajbench.cli.options import (
     parse_assignments,
     parse_floats,
 )
-from trajbench.engine.requests import MIRROR_MODES, PRECISIONS, VAL_SCHEDULES, TrainRequest
+from trajbench.engine.requests import (
+    DEVICE_CHOICES,
+    MIRROR_MODES,
+    PRECISIONS,
+    VAL_SCHEDULES,
+    TrainRequest,
+)
 
 TRAIN_EPILOG = """\
 examples:
@@ -46,8 +52,9 @@ def train_request(args: argparse.Namespace) -> TrainRequest:
         precision=args.precision, limit_train=args.limit_train, limit_val=args.limit_val,
         workdir=Path(args.workdir) if args.workdir else None,
         cache=Path(args.cache) if args.cache else None, device=args.device,
-        threads=args.threads, workers=args.workers, keep_milestones=not args.no_milestones,
-        force=args.force, progress=not args.no_progress)
+        threads=args.threads, workers=args.workers, deterministic=args.deterministic,
+        keep_milestones=not args.no_milestones, force=args.force,
+        progress=not args.no_progress)
 
 
 def train_argv(request: TrainRequest) -> list[str]:
@@ -75,7 +82,8 @@ def train_argv(request: TrainRequest) -> list[str]:
         argv += ["--lr-values", format_floats(r.lr_values)]
     if r.mirror != d.mirror:
         argv += ["--mirror", r.mirror or "none"]
-    argv += [flag for flag, on in (("--no-milestones", not r.keep_milestones),
+    argv += [flag for flag, on in (("--deterministic", r.deterministic),
+                                   ("--no-milestones", not r.keep_milestones),
                                    ("--force", r.force), ("--no-progress", not r.progress)) if on]
     return argv
 
@@ -107,14 +115,46 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 def add_precision_argument(p: argparse.ArgumentParser, what: str,
                            default: str | None = "fp32") -> None:
-    """``--precision fp32|bf16|auto`` (shared by train, eval, reproduce and compare); `default`
-    None leaves the choice to the caller (reproduce: the scale's) and says so in the help."""
+    """``--precision fp32|tf32|bf16|auto`` (shared by train, eval, reproduce and compare);
+    `default` None leaves the choice to the caller (reproduce: the scale's) and says so in the
+    help."""
     said = "fp32 (default)" if default == "fp32" else "fp32"
     p.add_argument("--precision", choices=PRECISIONS, default=default,
-                   help=f"numeric precision of {what}: {said}; bf16: bfloat16 autocast "
-                        "with fp32 weights, for CUDA and CPUs with AMX-BF16 / AVX512-BF16 "
-                        "(elsewhere it warns and runs much slower); auto: bf16 where it "
-                        "pays (CUDA, CPUs with AMX-BF16), else fp32")
+                   help=f"numeric precision of {what}: {said}: strict float32 (TF32 off on "
+                        "CUDA); tf32: TF32 matmuls and cuDNN convolutions on CUDA (Ampere and "
+                        "newer), exactly fp32 on a CPU; bf16: bfloat16 autocast with fp32 "
+                        "weights, for CUDA and CPUs with AMX-BF16 / AVX512-BF16 (elsewhere it "
+                        "warns and runs much slower); auto: bf16 where it pays (CUDA of compute "
+                        "capability 8.0 or newer, CPUs with AMX-BF16), else fp32, decided on "
+                        "the machine that runs the job")
+
+
+#: ``--device`` help, shared by every command that computes
+DEVICE_HELP = (f"{' | '.join(DEVICE_CHOICES)}: auto (default) is cuda:LOCAL_RANK when CUDA is "
+               "available, else cpu; cuda is cuda:LOCAL_RANK (one GPU per torchrun rank); "
+               "cuda:N one GPU of a single process (refused under torchrun)")
+#: ``--workers`` help (train, eval, reproduce, compare)
+WORKERS_HELP = ("DataLoader worker processes (default: min(8, CPUs - 1) on CUDA, 0 on CPU; 0 "
+                "loads in the main process)")
+#: ``--deterministic`` help (train, eval)
+DETERMINISTIC_HELP = ("torch's deterministic algorithms (cuDNN deterministic, no benchmark, "
+                      "CUBLAS_WORKSPACE_CONFIG=:4096:8): same results run to run on CUDA, at a "
+                      "cost: index_add / scatter backward run slower and ops without a "
+                      "deterministic kernel raise an error; on the CPU trajbench is already "
+                      "bit-deterministic at a fixed --threads (where exact resume holds). Not "
+                      "part of the run id")
+
+
+def add_device_argument(p: argparse.ArgumentParser) -> None:
+    """``--device auto|cpu|cuda|cuda:N`` (default auto; checked by the request and by
+    `trajbench.engine.distributed.pick_device`, so a bad name is one error line)."""
+    p.add_argument("--device", default="auto", metavar="|".join(DEVICE_CHOICES),
+                   help=DEVICE_HELP)
+
+
+def add_workers_argument(p: argparse.ArgumentParser) -> None:
+    """``--workers N`` (default None: the device's default)."""
+    p.add_argument("--workers", type=int, default=None, metavar="N", help=WORKERS_HELP)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -150,11 +190,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--limit-val", type=int, default=None, help="first N val scenarios")
     p.add_argument("--workdir", default=None, help="shared folder (default: RUN_DIR's parent)")
     p.add_argument("--cache", default=None, help="feature cache root (default: WORKDIR/cache)")
-    p.add_argument("--device", default=_DEFAULTS.device,
-                   help="auto (CUDA if available), cpu, cuda")
+    add_device_argument(p)
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
-    p.add_argument("--workers", type=int, default=_DEFAULTS.workers,
-                   help="DataLoader worker processes")
+    add_workers_argument(p)
+    p.add_argument("--deterministic", action="store_true", help=DETERMINISTIC_HELP)
     p.add_argument("--no-milestones", action="store_true", help="no epoch_XXX.pt copies")
     p.add_argument("--force", action="store_true",
                    help="discard RUN_DIR if it holds a different run instead of refusing")

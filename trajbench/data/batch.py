@@ -49,9 +49,10 @@ class SceneDataset(Dataset):
         mirror_prob: probability that a sample is mirrored (the reference's 0.3).
         seed: augmentation seed; the draw for (seed, epoch, index) is deterministic.
 
-    Call `set_epoch` before iterating each epoch; worker processes copy the dataset when an
-    iterator starts, so `make_loader` refuses ``persistent_workers`` with augmentation (the
-    workers would keep the first epoch's draws forever).
+    Call `set_epoch` before iterating each epoch, or index with ``(epoch, index)``; worker
+    processes copy the dataset when an iterator starts, so `make_loader` (plain indices) refuses
+    ``persistent_workers`` with augmentation (the workers would keep the first epoch's draws
+    forever); the training loop's persistent loader passes the epoch in every item.
     """
 
     def __init__(self, cache: FeatureCache | str | Path, mirror_mode: MirrorMode | None = None,
@@ -70,12 +71,17 @@ class SceneDataset(Dataset):
     def __len__(self) -> int:
         return len(self.cache)
 
-    def __getitem__(self, index: int) -> Sample:
+    def __getitem__(self, index: int | tuple[int, int]) -> Sample:
+        """Scene `index`, or ``(epoch, index)``: that epoch's augmentation draw (what a
+        persistent loader's workers use: `trajbench.engine.data.EpochBatches`)."""
+        epoch = self.epoch
+        if isinstance(index, tuple):
+            epoch, index = index
         meta, prims = dict(self.cache.meta(index)), self.cache.arrays(index)
         ac = sc = prims
         mirrored = False
         if self.mirror_mode is not None:
-            rng = np.random.default_rng([self.seed, self.epoch, index])
+            rng = np.random.default_rng([self.seed, epoch, index])
             mirrored = bool(rng.random() < self.mirror_prob)
             if mirrored:
                 ac, sc = mirror(prims, self.layout, self.mirror_mode)

@@ -1,18 +1,29 @@
 """The engine's entry points: `train` (a `TrainRequest`) and `evaluate` (an `EvalRequest`).
 
 Both resolve the request (registry names, adapter, data layout, run spec) and run it through
-the same code whether the caller is the CLI, ``reproduce`` / ``compare`` or a cluster job.
+the same code whether the caller is the CLI, ``reproduce`` / ``compare`` or a cluster job, on
+the machine that runs it: the device name goes through
+`trajbench.engine.distributed.pick_device`, and the precision (``auto`` included) is resolved
+for that device here, so that a job planned elsewhere gets what its own hardware supports; the
+run spec, ``metrics.json`` and the store's provenance record the precision that ran. A run holds
+the precision's TF32 flags (`trajbench.precision.tf32_flags`) from start to end, so its backward
+passes run in the same matmul precision as the forward passes; ``deterministic`` turns on
+torch's deterministic algorithms first (`trajbench.engine.determinism`), and both are put back
+as they were when the call returns.
 """
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from dataclasses import fields, is_dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
 
-from trajbench.engine.distributed import env_world, init_distributed, shutdown
+from trajbench.engine.determinism import set_deterministic
+from trajbench.engine.distributed import env_world, init_distributed, pick_device, shutdown
 from trajbench.engine.loop import TrainResult, train_run
 from trajbench.engine.predict import EvalResult, evaluate_model
 from trajbench.engine.requests import EvalRequest, TrainRequest
@@ -20,19 +31,26 @@ from trajbench.engine.runs import RunSpec, load_model, make_spec
 from trajbench.evaluation.store import Provenance
 from trajbench.features.config import FeatureConfig
 from trajbench.io import stable_digest
+from trajbench.precision import CONCRETE, tf32_flags
 from trajbench.precision import resolve as resolve_precision
 from trajbench.registry import PREDICTORS, build_adapter
 
 
-def resolve_train(request: TrainRequest, world_size: int | None = None) -> RunSpec:
+def resolve_train(request: TrainRequest, world_size: int | None = None, *,
+                  precision: str | None = None) -> RunSpec:
     """The `RunSpec` of `request` (checks predictor, data and recipe; writes nothing).
 
     `world_size`: the number of processes (default: from the torchrun environment). The
     precision is resolved for ``request.device`` here (``auto`` → what this machine's hardware
-    supports), so the run id says what runs."""
+    supports), so the run id says what runs; a planner gives the concrete `precision` it
+    expects on the target machine instead (`trajbench.precision.resolve_for_target`)."""
     if world_size is None:
         _, world_size, _ = env_world()
-    precision = resolve_precision(request.precision, request.device)
+    if precision is None:
+        precision = resolve_precision(request.precision, request.device)
+    elif precision not in CONCRETE:
+        raise ValueError(f"resolve_train needs a concrete precision ({', '.join(CONCRETE)}), "
+                         f"not {precision!r}")
     return make_spec(
         request.predictor, request.dataset, request.root, seed=request.seed,
         options=dict(request.options), overrides=dict(request.overrides), epochs=request.epochs,
@@ -48,16 +66,33 @@ def train(request: TrainRequest) -> TrainResult:
     """Train (or resume, or skip when finished) the run of `request` in ``request.out``.
 
     Under torchrun every process calls this with the same request; the process group is set up
-    and torn down here."""
-    spec = resolve_train(request)
-    info = init_distributed(request.device)
+    and torn down here. ``request.workers`` None leaves the number of DataLoader workers to the
+    device's default (`trajbench.engine.data.default_workers`)."""
+    with _deterministic(request.deterministic):
+        spec = resolve_train(request)
+        info = init_distributed(request.device)
+        try:
+            with tf32_flags(spec.precision, info.device):
+                return train_run(spec, request.out, workdir=request.workdir,
+                                 cache_root=request.cache, threads=request.threads,
+                                 progress=request.progress,
+                                 keep_milestones=request.keep_milestones, force=request.force,
+                                 num_workers=request.workers, info=info)
+        finally:
+            shutdown(info)
+
+
+@contextlib.contextmanager
+def _deterministic(enabled: bool) -> Iterator[None]:
+    """Deterministic algorithms for the duration when `enabled` (restored after); else nothing."""
+    if not enabled:
+        yield
+        return
+    previous = set_deterministic(True)
     try:
-        return train_run(spec, request.out, workdir=request.workdir, cache_root=request.cache,
-                         threads=request.threads, progress=request.progress,
-                         keep_milestones=request.keep_milestones, force=request.force,
-                         num_workers=request.workers, info=info)
+        yield
     finally:
-        shutdown(info)
+        previous.restore()
 
 
 def horizon_overrides(predictor: str, overrides: dict[str, Any], layout: str) -> dict[str, Any]:
@@ -91,14 +126,24 @@ def evaluate(request: EvalRequest) -> EvalResult:
     to the same data elsewhere). Without: ``predictor`` built from its defaults plus
     ``overrides`` (the data's horizon for training-free predictors). The forward passes run in
     ``request.precision`` resolved for ``request.device``; the provenance (in the store and in
-    ``metrics.json``) records it under ``extra["precision"]``, and a run's training precision
-    under ``extra["train_precision"]``."""
+    ``metrics.json``) records it under ``extra["precision"]``, a run's training precision under
+    ``extra["train_precision"]`` (and ``extra["deterministic"]`` when it was on).
+    ``request.workers`` None: the device's default number of DataLoader workers."""
+    with _deterministic(request.deterministic):
+        _, _, local_rank = env_world()
+        device = pick_device(request.device, local_rank)
+        precision = resolve_precision(request.precision, device)
+        with tf32_flags(precision, device):
+            return _evaluate(request, device, precision)
+
+
+def _evaluate(request: EvalRequest, device: torch.device, precision: str) -> EvalResult:
     if request.threads:
         torch.set_num_threads(request.threads)
     out = Path(request.out)
-    precision = resolve_precision(request.precision, request.device)
+    noted = {"deterministic": True} if request.deterministic else {}
     if request.run is not None:
-        model, info = load_model(request.run, request.checkpoint, device=request.device)
+        model, info = load_model(request.run, request.checkpoint, device=device)
         spec = info.spec
         adapter = build_adapter(spec.dataset, spec.options)
         root = Path(request.root or spec.root)
@@ -109,7 +154,7 @@ def evaluate(request: EvalRequest) -> EvalResult:
                                 config_hash=info.run_id,
                                 extra={"epoch": info.epoch, "seed": spec.seed,
                                        "precision": precision,
-                                       "train_precision": spec.precision})
+                                       "train_precision": spec.precision, **noted})
         cache = Path(request.cache) if request.cache else Path(request.run).resolve().parent / \
             "cache"
     else:
@@ -126,8 +171,8 @@ def evaluate(request: EvalRequest) -> EvalResult:
         provenance = Provenance(request.dataset, request.split, request.predictor,
                                 config_hash=stable_digest(
                                     {"predictor": request.predictor, "overrides": overrides},
-                                    12), extra={"precision": precision})
+                                    12), extra={"precision": precision, **noted})
         cache = Path(request.cache) if request.cache else out.resolve().parent / "cache"
     return evaluate_model(model, provenance, adapter, root, out, cache, limit,
-                          request.batch_size, request.device, progress=request.progress,
-                          precision=precision)
+                          request.batch_size, device, progress=request.progress,
+                          precision=precision, num_workers=request.workers)

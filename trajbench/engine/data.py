@@ -12,10 +12,14 @@ from __future__ import annotations
 import functools
 import hashlib
 import json
+import os
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import torch
+from tensordict import TensorDict
 from torch.utils.data import DataLoader
 
 from trajbench.adapter import DatasetAdapter
@@ -117,10 +121,63 @@ def val_batches(n: int, batch_size: int, world_size: int = 1, rank: int = 0) -> 
     return [mine[i : i + batch_size] for i in range(0, len(mine), batch_size)]
 
 
-def loader(dataset: SceneDataset, batches: list[list[int]], with_rpe: bool,
-           num_workers: int = 0) -> DataLoader:
-    """A `DataLoader` yielding padded `TensorDict` batches for fixed index lists; its worker
-    processes die with the parent, even when it is killed (`trajbench.data.batch.worker_init`)."""
+class EpochBatches:
+    """A batch sampler over the epochs of a run: iterating it yields this rank's batches of the
+    current epoch (`epoch_batches`) as ``(epoch, index)`` items, so that one persistent loader
+    serves every epoch and its workers draw each epoch's mirror augmentation (the dataset
+    reads the epoch from the item, not from its own copy). `set_epoch` before each epoch."""
+
+    def __init__(self, n: int, batch_size: int, seed: int, world_size: int = 1,
+                 rank: int = 0) -> None:
+        self.n, self.batch_size, self.seed = n, batch_size, seed
+        self.world_size, self.rank = world_size, rank
+        self.epoch = 0
+        self._batches = epoch_batches(n, batch_size, seed, 0, world_size, rank)
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+        self._batches = epoch_batches(self.n, self.batch_size, self.seed, epoch,
+                                      self.world_size, self.rank)
+
+    def __len__(self) -> int:
+        return len(self._batches)
+
+    def __iter__(self) -> Iterator[list[tuple[int, int]]]:
+        for batch in self._batches:
+            yield [(self.epoch, i) for i in batch]
+
+
+def default_workers(device: torch.device | str) -> int:
+    """DataLoader workers when none are asked for: ``min(8, CPUs - 1)`` on CUDA (the CPUs of
+    this process's affinity, shared by the ranks of a node), 0 (the main process) on a CPU,
+    where workers would compete with the model for the same cores."""
+    if torch.device(device).type != "cuda":
+        return 0
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        cpus = os.cpu_count() or 1
+    per_rank = cpus // max(int(os.environ.get("LOCAL_WORLD_SIZE", "1")), 1)
+    return max(0, min(8, per_rank - 1))
+
+
+def loader(dataset: SceneDataset, batches: Iterable[list[Any]], with_rpe: bool,
+           num_workers: int = 0, device: torch.device | str = "cpu") -> DataLoader:
+    """A `DataLoader` yielding padded `TensorDict` batches for `batches` (index lists, or an
+    `EpochBatches`); its worker processes die with the parent, even when it is killed
+    (`trajbench.data.batch.worker_init`). With workers they persist across iterations (one
+    spawn per run, not per epoch) and prefetch 4 batches each on CUDA; on CUDA batches come in
+    pinned memory, so that ``batch.to(device, non_blocking=True)`` overlaps the copy."""
+    cuda = torch.device(device).type == "cuda"
+    extra: dict[str, Any] = {}
+    if num_workers > 0:
+        extra = {"persistent_workers": True, "prefetch_factor": 4 if cuda else 2}
     return DataLoader(dataset, batch_sampler=batches, num_workers=num_workers,
                       collate_fn=functools.partial(collate_scenes, with_rpe=with_rpe),
-                      worker_init_fn=worker_init_fn())
+                      worker_init_fn=worker_init_fn(), pin_memory=cuda and
+                      torch.cuda.is_available(), **extra)
+
+
+def to_device(batch: TensorDict, device: torch.device) -> TensorDict:
+    """`batch` on `device` (itself on a CPU; a non-blocking copy from pinned memory on CUDA)."""
+    return batch if device.type == "cpu" else batch.to(device, non_blocking=True)

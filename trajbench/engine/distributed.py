@@ -2,8 +2,9 @@
 
 ``torchrun --nproc_per_node N -m trajbench train ...`` sets ``WORLD_SIZE``, ``RANK`` and
 ``LOCAL_RANK``; `init_distributed` then joins the group (gloo on CPU, nccl on CUDA) and picks
-``cuda:LOCAL_RANK`` when CUDA is used. Without those variables nothing is initialised and every
-helper here degrades to the single-process behaviour.
+``cuda:LOCAL_RANK`` when CUDA is used (`pick_device`: an explicit ``cuda:N`` is refused there).
+Without those variables nothing is initialised and every helper here degrades to the
+single-process behaviour.
 """
 
 from __future__ import annotations
@@ -15,6 +16,8 @@ from typing import Any
 
 import torch
 import torch.distributed as dist
+
+from trajbench.engine.requests import check_device
 
 
 @dataclass(frozen=True)
@@ -37,32 +40,71 @@ class DistInfo:
 
 
 def env_world() -> tuple[int, int, int]:
-    """``(rank, world_size, local_rank)`` from the torchrun variables (``(0, 1, 0)`` without)."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    rank = int(os.environ.get("RANK", "0"))
-    local = int(os.environ.get("LOCAL_RANK", str(rank)))
-    return rank, world, local
+    """``(rank, world_size, local_rank)`` from the torchrun variables (``(0, 1, 0)`` without);
+    a value that is not an integer is a ValueError naming the variable."""
+    values = {}
+    for name, default in (("WORLD_SIZE", "1"), ("RANK", "0")):
+        values[name] = _env_int(name, default)
+    values["LOCAL_RANK"] = _env_int("LOCAL_RANK", str(values["RANK"]))
+    return values["RANK"], values["WORLD_SIZE"], values["LOCAL_RANK"]
 
 
-def pick_device(name: str = "auto", local_rank: int = 0) -> torch.device:
-    """``auto``: ``cuda:LOCAL_RANK`` when CUDA is available, else CPU; or an explicit name."""
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    if name == "cuda":
-        if not torch.cuda.is_available():
-            raise ValueError("--device cuda, but CUDA is not available")
-        return torch.device("cuda", local_rank % max(torch.cuda.device_count(), 1))
-    return torch.device(name)
+def _env_int(name: str, default: str) -> int:
+    text = os.environ.get(name, default)
+    try:
+        return int(text)
+    except ValueError:
+        raise ValueError(f"environment variable {name}={text!r} is not an integer (torchrun "
+                         "sets WORLD_SIZE, RANK and LOCAL_RANK)") from None
 
 
-def init_distributed(device: str = "auto", timeout_s: float = 6 * 3600) -> DistInfo:
-    """Join the torchrun process group if there is one; always returns where to compute.
+def pick_device(name: str | torch.device = "auto", local_rank: int = 0, *,
+                world_size: int | None = None) -> torch.device:
+    """The device that ``--device NAME`` means for the process of `local_rank` on its node.
+
+    ``auto``: ``cuda:LOCAL_RANK`` when CUDA is available, else the CPU; ``cuda``:
+    ``cuda:LOCAL_RANK`` (refused without CUDA); ``cuda:N``: that GPU (refused when N is not
+    below the device count, and under torchrun, where every rank takes ``cuda:LOCAL_RANK``);
+    ``cpu``. `world_size` defaults to the torchrun environment's. Every refusal is one
+    ValueError line naming ``--device``."""
+    text = check_device(str(name))
+    if world_size is None:
+        _, world_size, _ = env_world()
+    if text == "cpu":
+        return torch.device("cpu")
+    available = torch.cuda.is_available()
+    if text == "auto" and not available:
+        return torch.device("cpu")
+    if not available:
+        raise ValueError(f"--device {text}, but CUDA is not available here (torch "
+                         f"{torch.__version__}); use --device cpu or auto")
+    count = torch.cuda.device_count()
+    if text in ("auto", "cuda"):
+        if local_rank >= count:
+            raise ValueError(f"--device {text}: LOCAL_RANK {local_rank} needs cuda:{local_rank}, "
+                             f"but {count} CUDA device(s) are visible; start at most {count} "
+                             "processes per node")
+        return torch.device("cuda", local_rank)
+    index = int(text.partition(":")[2])
+    if world_size > 1:
+        raise ValueError(f"--device {text} under torchrun ({world_size} processes): each rank "
+                         "takes cuda:LOCAL_RANK; pass --device cuda")
+    if index >= count:
+        raise ValueError(f"--device {text}: only {count} CUDA device(s) are visible "
+                         f"(cuda:0 to cuda:{count - 1})")
+    return torch.device("cuda", index)
+
+
+def init_distributed(device: str | torch.device = "auto",
+                     timeout_s: float = 6 * 3600) -> DistInfo:
+    """Join the torchrun process group if there is one; always returns where to compute
+    (`pick_device` of `device` for this process's ``LOCAL_RANK``).
 
     The long default timeout lets the other ranks wait at the barrier while rank 0
     preprocesses a large split.
     """
     rank, world, local = env_world()
-    dev = pick_device(device, local)
+    dev = pick_device(device, local, world_size=world)
     if world <= 1:
         return DistInfo(0, 1, 0, dev, False)
     if dev.type == "cuda":
@@ -113,8 +155,23 @@ def mean_over_ranks(info: DistInfo, values: torch.Tensor) -> torch.Tensor:
     return values
 
 
+def sum_over_ranks(info: DistInfo, values: torch.Tensor) -> torch.Tensor:
+    """Element-wise sum of a tensor over the ranks (a copy; the input is untouched)."""
+    values = values.detach().clone()
+    if info.distributed:
+        dist.all_reduce(values, op=dist.ReduceOp.SUM)
+    return values
+
+
 def wrap_model(model: torch.nn.Module, info: DistInfo) -> torch.nn.Module:
-    """DDP around `model` when distributed (unused parameters allowed: DGFNet has some)."""
+    """DDP around `model` when distributed, with ``find_unused_parameters=True`` (DGFNet has
+    parameters that no forward uses: its attention key biases).
+
+    DDP's ``static_graph`` mode would suit DGFNet (the unused set never changes) and save the
+    graph traversal after each forward, but in a 2-rank gloo run on the CPU (torch 2.13) it
+    changed the first optimiser step: the logged losses left the 1-process run's by 1e-4
+    (relative) from step 1 on, while ``find_unused_parameters`` matches it to float rounding
+    (`tests/engine/test_engine_ddp.py`). Correctness first: it is not used."""
     if not info.distributed:
         return model
     from torch.nn.parallel import DistributedDataParallel

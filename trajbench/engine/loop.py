@@ -23,6 +23,7 @@ printed line, a log record and the ``resumed_from`` entry of the next epoch line
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -144,10 +145,6 @@ def _rng_record() -> dict[str, Any]:
             "python": [random.getstate()[0], list(random.getstate()[1])]}
 
 
-def _batch_to(batch, device: torch.device):
-    return batch if device.type == "cpu" else batch.to(device)
-
-
 def _prepare_data(spec: RunSpec, cache_root: Path, info: dist.DistInfo,
                   progress: bool) -> dict[str, Path]:
     """Rank 0 preprocesses train and val (resumable); the others wait and get the paths."""
@@ -265,6 +262,8 @@ class TrainContext:
     optimizer: torch.optim.Optimizer
     lr_at: PolylineLR
     train_set: SceneDataset
+    train_batches: D.EpochBatches
+    train_loader: Any
     val_loader: Any
     schedule: ValSchedule
     with_rpe: bool
@@ -282,7 +281,7 @@ class TrainContext:
 def train_run(spec: RunSpec, run_dir: str | Path, *, workdir: str | Path | None = None,
               cache_root: str | Path | None = None, device: str = "auto",
               threads: int | None = None, progress: bool = True, keep_milestones: bool = True,
-              force: bool = False, num_workers: int = 0,
+              force: bool = False, num_workers: int | None = None,
               info: dist.DistInfo | None = None) -> TrainResult:
     """Train (or resume, or skip when finished) the run `spec` in `run_dir`.
 
@@ -300,11 +299,12 @@ def train_run(spec: RunSpec, run_dir: str | Path, *, workdir: str | Path | None 
     own_group = info is None
     info = info or dist.init_distributed(device)
     try:
-        if spec.world_size != info.world_size:
-            raise ValueError(f"the spec is for {spec.world_size} processes, this run has "
-                             f"{info.world_size}")
+        if spec.world_size != info.world_size:  # the same run id (`runs.hashed_fields`)
+            spec = dataclasses.replace(spec, world_size=info.world_size)
         if threads:
             torch.set_num_threads(int(threads))
+        if num_workers is None:
+            num_workers = D.default_workers(info.device)
         result = _train(spec, run_dir, Path(workdir) if workdir else run_dir.parent,
                         Path(cache_root) if cache_root else None, threads, progress,
                         keep_milestones, force, num_workers, info, t0)
@@ -342,6 +342,7 @@ def _train(spec: RunSpec, run_dir: Path, workdir: Path, cache_root: Path | None,
         write_config(run_dir, spec, {"workdir": str(workdir), "cache_root": str(cache_root),
                                      "device": str(info.device), "threads": threads,
                                      "num_workers": num_workers,
+                                     "deterministic": torch.are_deterministic_algorithms_enabled(),
                                      "git_revision": git_revision()})
     caches = _prepare_data(spec, cache_root, info, progress and main)
 
@@ -373,12 +374,16 @@ def _train(spec: RunSpec, run_dir: Path, workdir: Path, cache_root: Path | None,
                              mirror_prob=spec.mirror_prob, seed=spec.seed)
     val_set = SceneDataset(caches["val"])
     per_rank = spec.batch_size // info.world_size
+    train_batches = D.EpochBatches(len(train_set), spec.batch_size, spec.seed,
+                                   info.world_size, info.rank)
     ctx = TrainContext(
         spec=spec, run_id=run_id, run_dir=run_dir, info=info, model=model,
         ddp_model=dist.wrap_model(model, info), optimizer=optimizer, lr_at=lr_at,
-        train_set=train_set,
+        train_set=train_set, train_batches=train_batches,
+        train_loader=D.loader(train_set, train_batches, with_rpe, num_workers, info.device),
         val_loader=D.loader(val_set, D.val_batches(len(val_set), per_rank, info.world_size,
-                                                   info.rank), with_rpe, num_workers),
+                                                   info.rank), with_rpe, num_workers,
+                            info.device),
         schedule=ValSchedule(**dict(spec.val_schedule.items())), with_rpe=with_rpe,
         num_workers=num_workers, log=log, board=_tensorboard(run_dir, main, state.global_step),
         show=progress and main,
@@ -410,26 +415,19 @@ def _run_epoch(ctx: TrainContext, state: TrainState, epoch: int) -> dict[str, An
         group["lr"] = lr
     seed_everything(D.derive_seed("epoch", spec.seed, info.rank, epoch))
     ctx.train_set.set_epoch(epoch)
-    batches = D.epoch_batches(len(ctx.train_set), spec.batch_size, spec.seed, epoch,
-                              info.world_size, info.rank)
+    ctx.train_batches.set_epoch(epoch)
+    n_batches = len(ctx.train_batches)
     ctx.ddp_model.train()
     sums: dict[str, float] = {}
-    bar = tqdm(D.loader(ctx.train_set, batches, ctx.with_rpe, ctx.num_workers),
-               total=len(batches), desc=f"epoch {epoch + 1}/{spec.epochs}", disable=not ctx.show)
+    bar = tqdm(ctx.train_loader, total=n_batches, desc=f"epoch {epoch + 1}/{spec.epochs}",
+               disable=not ctx.show)
     for batch in bar:
-        batch = _batch_to(batch, info.device)
-        with autocast(ctx.precision, info.device):
-            forecast = ctx.ddp_model(batch)
-        if ctx.precision != "fp32":
-            forecast = upcast(forecast)  # the loss in fp32 (`trajbench.precision`)
-        losses = ctx.model.loss(forecast, batch)
-        ctx.optimizer.zero_grad(set_to_none=True)
-        losses["loss"].backward()
-        ctx.optimizer.step()
-        names = sorted(losses)
-        values = dist.mean_over_ranks(info, torch.stack(
-            [torch.as_tensor(losses[k]).detach().double().reshape(()) for k in names]))
-        terms = dict(zip(names, values.cpu().tolist(), strict=True))
+        try:
+            names, values = train_step(ctx, D.to_device(batch, info.device))
+        except torch.cuda.OutOfMemoryError as exc:
+            raise out_of_memory(ctx, state, epoch, exc) from None
+        # the step's one host sync: the logged values (mean over ranks)
+        terms = dict(zip(names, dist.mean_over_ranks(info, values).tolist(), strict=True))
         if not math.isfinite(terms["loss"]):
             raise FloatingPointError(f"non-finite loss {terms['loss']} at epoch {epoch}, step "
                                      f"{state.global_step}")
@@ -443,8 +441,8 @@ def _run_epoch(ctx: TrainContext, state: TrainState, epoch: int) -> dict[str, An
         state.global_step += 1
         bar.set_postfix(loss=f"{terms['loss']:.3f}")
     bar.close()
-    n_steps = max(len(batches), 1)
-    summary: dict[str, Any] = {"epoch": epoch, "lr": lr, "steps": len(batches),
+    n_steps = max(n_batches, 1)
+    summary: dict[str, Any] = {"epoch": epoch, "lr": lr, "steps": n_batches,
                                "train_loss": sums.get("loss", math.nan) / n_steps,
                                "train": {k: v / n_steps for k, v in sums.items()}}
     val: ValResult | None = None
@@ -471,6 +469,67 @@ def _run_epoch(ctx: TrainContext, state: TrainState, epoch: int) -> dict[str, An
                    **({"resumed_from": resumed} if resumed else {})})
     state.epoch = epoch + 1
     return summary
+
+
+def step_losses(model: Predictor, ddp_model: torch.nn.Module, batch: Any, precision: str,
+                info: dist.DistInfo) -> dict[str, torch.Tensor]:
+    """Forward (in `precision`) and loss of one batch already on ``info.device``.
+
+    Under DDP, a predictor with ``loss_terms`` (a `trajbench.losses.RatioLoss`: numerators and
+    batch-wide counts) is normalised by the counts summed over the ranks, and each rank's loss
+    is scaled by the world size (DDP averages gradients): N ranks then take exactly the step
+    that one process takes on the global batch. A predictor with only ``loss`` is normalised
+    per rank (each rank's own mean; the same optimisation only when every rank's normaliser is
+    the same)."""
+    with autocast(precision, info.device):
+        forecast = ddp_model(batch)
+    if precision != "fp32":
+        forecast = upcast(forecast)  # the loss in fp32 (`trajbench.precision`)
+    loss_terms = getattr(model, "loss_terms", None)
+    if info.distributed and callable(loss_terms):
+        ratio = loss_terms(forecast, batch)
+        return ratio.combine(dist.sum_over_ranks(info, ratio.denominators()),
+                             scale=float(info.world_size))
+    return model.loss(forecast, batch)
+
+
+def train_step(ctx: TrainContext, batch: Any) -> tuple[list[str], torch.Tensor]:
+    """One optimiser step on `batch` (on the device): forward, loss, backward, Adam. Returns the
+    loss names (sorted) and their values ``[n]`` (float64, detached, still on the device: no
+    host sync here)."""
+    losses = step_losses(ctx.model, ctx.ddp_model, batch, ctx.precision, ctx.info)
+    ctx.optimizer.zero_grad(set_to_none=True)
+    losses["loss"].backward()
+    ctx.optimizer.step()
+    names = sorted(losses)
+    return names, torch.stack([losses[k].detach().double().reshape(()) for k in names])
+
+
+class OutOfDeviceMemory(ValueError):
+    """A training step ran out of device memory (the message says what to change); a
+    ValueError, so the CLI prints it as one line."""
+
+
+def out_of_memory(ctx: TrainContext, state: TrainState, epoch: int,
+                  exc: BaseException) -> OutOfDeviceMemory:
+    """The one-line error of a step that ran out of device memory: where, the batch size,
+    what to change, and where the run resumes (the checkpoints are written whole, at epoch
+    ends, so the last one is safe)."""
+    spec, info = ctx.spec, ctx.info
+    first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    fixes = []
+    config = spec.predictor_config or {}
+    if "checkpoint_fusion" in config and not config["checkpoint_fusion"]:
+        fixes.append("--set checkpoint_fusion=true (recomputes the fusion activations: about "
+                     "65 % less activation memory, about 20 % slower; same run id, so the run "
+                     "resumes)")
+    fixes.append("a smaller --batch-size (a new run)")
+    resume = (f"the run resumes from last.pt ({state.epoch} epoch(s) done)" if state.epoch
+              else "no epoch was finished, the run starts again")
+    return OutOfDeviceMemory(
+        f"out of memory on {info.device} at epoch {epoch}, step {state.global_step} (batch "
+        f"{spec.batch_size // info.world_size} per process, {spec.batch_size} global): {first}; "
+        f"try {' or '.join(fixes)}; {resume}")
 
 
 def _checkpoint(ctx: TrainContext, state: TrainState, summary: dict[str, Any]) -> None:

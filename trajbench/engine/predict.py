@@ -21,8 +21,8 @@ import torch
 from tqdm import tqdm
 
 from trajbench.adapter import DatasetAdapter
-from trajbench.data.batch import SceneDataset, make_loader
-from trajbench.engine.data import prepare_split
+from trajbench.data.batch import SceneDataset
+from trajbench.engine.data import default_workers, loader, prepare_split, to_device
 from trajbench.evaluation.ground_truth import load_ground_truth
 from trajbench.evaluation.results import EvalMetrics
 from trajbench.evaluation.scoring import score_store
@@ -51,25 +51,39 @@ def predict_store(
     only: str = "all",
     progress: bool = True,
     precision: str = "fp32",
+    num_workers: int | None = 0,
 ) -> PredictionStore:
     """Predictions of `model` for every scene of `dataset` (no augmentation), city frame, with
-    the forward passes in `precision`."""
+    the forward passes in `precision` on `device` (`num_workers` loader processes; None: the
+    device's default, `trajbench.engine.data.default_workers`).
+
+    Per batch one host sync besides the model's own: the city-frame trajectories and the
+    probabilities come back in one copy; masks, categories and metadata are read from the
+    batch as the loader made it, on the host."""
+    device = torch.device(device)
     model.eval().to(device)
+    workers = default_workers(device) if num_workers is None else num_workers
+    with_rpe = "rpe" in getattr(model, "consumes", ("rpe",))
+    batches = [list(range(i, min(i + batch_size, len(dataset))))
+               for i in range(0, len(dataset), batch_size)]
     parts = []
-    loader = make_loader(dataset, batch_size)
     with torch.no_grad():
-        for batch in tqdm(loader, desc=f"predict {provenance.predictor}", disable=not progress,
-                          unit="batch"):
-            batch = batch.to(device)
+        for host in tqdm(loader(dataset, batches, with_rpe, workers, device),
+                         total=len(batches), desc=f"predict {provenance.predictor}",
+                         disable=not progress, unit="batch"):
+            batch = to_device(host, device)
             with autocast(precision, device):
                 forecast = model(batch)
             if precision != "fp32":
                 forecast = upcast(forecast)
-            city = forecast_to_city(forecast, batch).cpu().numpy()
+            city = forecast_to_city(forecast, batch).double()  # [B, A, K, T, 2]
+            b, a, k = city.shape[:3]
+            both = torch.cat([city.reshape(b, a, k, -1), forecast.probs.detach().double()
+                              .reshape(b, a, k, 1)], dim=-1).cpu().numpy()  # the one copy
             parts.append(PredictionStore.from_batch(
-                city, forecast.probs.detach().double().cpu().numpy(),
-                batch["agents", "mask"].cpu().numpy(), batch["agents", "category"].cpu().numpy(),
-                batch["meta"], provenance, only=only,
+                both[..., :-1].reshape(city.shape), both[..., -1],
+                host["agents", "mask"].numpy(), host["agents", "category"].numpy(),
+                host["meta"], provenance, only=only,
             ))
     if not parts:
         raise ValueError(f"no scenes to predict in {dataset.cache.path}")
@@ -88,6 +102,7 @@ def evaluate_model(
     device: str | torch.device = "cpu",
     progress: bool = True,
     precision: str = "fp32",
+    num_workers: int | None = None,
 ) -> EvalResult:
     """Predict `provenance.split` under `root` with `adapter`, write the store, score it.
 
@@ -101,7 +116,8 @@ def evaluate_model(
                              limit=limit, layout=getattr(model, "layout", None),
                              progress=progress)
     store = predict_store(model, SceneDataset(prepared.cache_dir), provenance, batch_size,
-                          device, progress=progress, precision=precision)
+                          device, progress=progress, precision=precision,
+                          num_workers=num_workers)
     store_path = store.write(out / "predictions.parquet")
     try:
         truth, failures = load_ground_truth(adapter, Path(root), provenance.split,

@@ -5,7 +5,12 @@ trained weights on a given device. Deliberately **not** hashed: ``root`` and pat
 options (``map_dir``), so the same data in another folder or machine gives the same run id; the
 data enter the hash through ``data`` (per split, the relative file names and sizes, see
 `trajbench.engine.data.data_fingerprint`). Runtime choices (device, threads, workers, progress
-bars, cache location) are recorded in ``config.json`` under ``runtime`` but not hashed either.
+bars, cache location) are recorded in ``config.json`` under ``runtime`` but not hashed either;
+nor are the predictor config's ``runtime_fields`` (DGFNet's ``checkpoint_fusion``, ``tile_rows``
+and ``bucket_ratio``: a run resumes with them changed) or the number of processes
+(``world_size`` is hashed as 1: ``batch_size`` is the global batch and the loss is normalised
+over all ranks, so N ranks take the steps of one process; a planned job's id holds for any
+world size).
 
 Precision (`trajbench.precision`) changes the results, so it is part of the run's identity, with
 one rule that keeps every fp32 run id what it was before precisions existed: ``precision`` is
@@ -111,15 +116,41 @@ class RunSpec:
 
 
 def hashed_fields(spec: RunSpec) -> dict[str, Any]:
-    """The part of `spec` that determines the result (without root and path-valued options,
-    and without ``precision`` when it is fp32: fp32 run ids predate precisions)."""
+    """The part of `spec` that determines the result (module docstring): without root and
+    path-valued options, without ``precision`` when it is fp32 (fp32 run ids predate
+    precisions), with ``world_size`` as 1 (the batch size is global and the loss normalised
+    over all ranks, `trajbench.engine.loop.step_losses`) and without the predictor config's
+    runtime fields (`hashed_predictor_config`)."""
     data = spec.to_dict()
     for key in HASH_EXCLUDES:
         data.pop(key, None)
     if data.get("precision") == "fp32":
         data.pop("precision")
     data["options"] = {k: v for k, v in data["options"].items() if k not in PATH_OPTIONS}
+    data["world_size"] = 1
+    data["predictor_config"] = hashed_predictor_config(spec.predictor, spec.predictor_config)
     return data
+
+
+def hashed_predictor_config(predictor: str, config: dict[str, Any]) -> dict[str, Any]:
+    """`config` as it enters the run id: the fields that the predictor's config class lists in
+    ``runtime_fields`` (they change how the work is done, not the function: DGFNet's
+    ``checkpoint_fusion``, ``tile_rows``, ``bucket_ratio``) are left out, except those it lists
+    in ``hashed_at_default`` (fields that entered run ids before they became runtime choices),
+    which are hashed at their default value so that old run ids stay what they were."""
+    config_class = PREDICTORS.get(predictor).config if predictor in PREDICTORS else None
+    runtime = getattr(config_class, "runtime_fields", ())
+    if not runtime or not config or not dataclasses.is_dataclass(config_class):
+        return dict(config)
+    at_default = getattr(config_class, "hashed_at_default", ())
+    defaults = {f.name: f.default for f in dataclasses.fields(config_class)}
+    out = {}
+    for key, value in config.items():
+        if key in at_default:
+            out[key] = defaults[key]
+        elif key not in runtime:
+            out[key] = value
+    return out
 
 
 def run_hash(spec: RunSpec) -> str:

@@ -20,9 +20,11 @@ import torch
 from tensordict import TensorDict
 from tqdm.auto import tqdm
 
+from trajbench.engine.data import to_device
 from trajbench.engine.distributed import DistInfo, gather_objects
 from trajbench.forecast import Forecast, Predictor
 from trajbench.metrics import MetricAccumulator, displacement_metrics
+from trajbench.metrics.modes import check_prob
 from trajbench.precision import autocast, upcast
 from trajbench.scene import TrackCategory
 
@@ -40,46 +42,77 @@ class ValResult:
     scenarios: dict[str, dict[str, float]] = field(default_factory=dict)
 
 
-def focal_metrics(forecast: Forecast, batch: TensorDict) -> dict[str, torch.Tensor]:
-    """``{metric: [B]}`` for the focal agent of each scene (float64; NaN: no focal / no GT)."""
+def focal_metrics(forecast: Forecast, batch: TensorDict,
+                  check_prob_values: bool = True) -> dict[str, torch.Tensor]:
+    """``{metric: [B]}`` for the focal agent of each scene (float64; NaN: no focal / no GT).
+    `check_prob_values` False: the caller checks the focal probabilities (`focal_probs`) on
+    the host (`trajbench.metrics.displacement.displacement_metrics`)."""
     agents = batch["agents"]
-    focal = (agents["category"].long() == int(TrackCategory.FOCAL)) & agents["mask"].bool()
-    has = focal.any(dim=1)
-    idx = focal.float().argmax(dim=1)  # first focal slot (exactly one per valid scene)
+    idx, has = _focal_rows(batch)
     rows = torch.arange(len(idx), device=idx.device)
     pred = forecast.trajs.detach()[rows, idx].double()  # [B, K, T, 2]
     prob = forecast.probs.detach()[rows, idx].double()  # [B, K]
     gt = agents["future"][rows, idx].double()  # [B, T, 2]
     valid = agents["future_mask"][rows, idx].bool() & has[:, None]
-    return displacement_metrics(pred, gt, prob, k=KS, valid=valid)
+    return displacement_metrics(pred, gt, prob, k=KS, valid=valid,
+                                check_prob_values=check_prob_values)
+
+
+def _focal_rows(batch: TensorDict) -> tuple[torch.Tensor, torch.Tensor]:
+    """The focal agent's slot of each scene ``[B]`` (the first, exactly one per valid scene)
+    and whether the scene has one ``[B]``."""
+    agents = batch["agents"]
+    focal = (agents["category"].long() == int(TrackCategory.FOCAL)) & agents["mask"].bool()
+    return focal.float().argmax(dim=1), focal.any(dim=1)
+
+
+def focal_probs(forecast: Forecast, batch: TensorDict) -> torch.Tensor:
+    """``[B, K]`` mode probabilities of each scene's focal agent (float64)."""
+    idx, _ = _focal_rows(batch)
+    rows = torch.arange(len(idx), device=idx.device)
+    return forecast.probs.detach()[rows, idx].double()
 
 
 @torch.no_grad()
 def validate(model: Predictor, loader, info: DistInfo, progress: bool = False,
              desc: str = "val", precision: str = "fp32") -> ValResult:
     """Run `model` (unwrapped, eval mode) over this rank's val batches; reduce over ranks.
-    `precision`: of the forward passes (concrete: ``fp32`` / ``bf16``)."""
+    `precision`: of the forward passes (concrete: ``fp32`` / ``bf16``).
+
+    Per batch one host sync besides the model's own: the focal metrics and the batch loss
+    come back in one copy."""
     was_training = model.training
     model.eval()
     scenarios: dict[str, dict[str, float]] = {}
-    loss_sum, loss_n = 0.0, 0
-    for batch in tqdm(loader, desc=desc, leave=False, disable=not progress):
-        batch = batch.to(info.device) if info.device.type != "cpu" else batch
+    loss_sum = 0.0
+    loss_n = 0
+    for host in tqdm(loader, desc=desc, leave=False, disable=not progress):
+        batch = to_device(host, info.device)
         with autocast(precision, info.device):
             forecast = model(batch)
         if precision != "fp32":
             forecast = upcast(forecast)  # metrics and loss in fp32 (`trajbench.precision`)
-        values = {k: v.cpu().numpy() for k, v in focal_metrics(forecast, batch).items()}
-        for i, meta in enumerate(batch["meta"]):
-            scenarios[str(meta["scenario_id"])] = {k: float(v[i]) for k, v in values.items()}
+        metrics = focal_metrics(forecast, batch, check_prob_values=False)
+        names = sorted(metrics)
         try:
-            loss = float(model.loss(forecast, batch)["loss"])
+            loss = model.loss(forecast, batch)["loss"].detach().double()
         except NotImplementedError:
-            loss = float("nan")
-        loss_sum += loss * len(batch["meta"])
-        loss_n += len(batch["meta"])
+            loss = torch.full((), float("nan"), dtype=torch.float64, device=info.device)
+        stacked = torch.stack([metrics[k] for k in names])  # [M, B]
+        probs = focal_probs(forecast, batch)  # [B, K]
+        joined = torch.cat([stacked, probs.T, loss.reshape(1, 1).expand(1, stacked.shape[1])])
+        values = joined.cpu().numpy()  # [M + K + 1, B], the one copy
+        check_prob(torch.from_numpy(values[len(names):-1].T), probs.shape[0], probs.shape[1],
+                   renormalize=True)
+        for i, meta in enumerate(host["meta"]):
+            scenarios[str(meta["scenario_id"])] = {
+                k: float(values[j, i]) for j, k in enumerate(names)}
+        n = len(host["meta"])
+        loss_sum += float(values[-1, 0]) * n
+        loss_n += n
     model.train(was_training)
-    parts = gather_objects(info, (scenarios, loss_sum, loss_n))
+    loss_total = loss_sum
+    parts = gather_objects(info, (scenarios, loss_total, loss_n))
     merged: dict[str, dict[str, float]] = {}
     for part, _, _ in parts:
         for sid, vals in part.items():

@@ -7,17 +7,28 @@ seed (a `TrainRequest` and the `EvalRequest` of its run) and one per parameter-f
 data fingerprint, seed, recipe), for an evaluation-only job `trajbench.engine.api.evaluation_id`.
 Neither depends on where the data lies, so moving the data root finds the same finished jobs.
 The job folder is ``WORKDIR/runs/<predictor>-s<seed>-<id>``; its evaluation goes to
-``eval-<split>/`` inside it. Jobs get a concrete precision (``fp32`` / ``bf16``): training and
-evaluation run in it, and a bf16 job's id differs from its fp32 twin's (fp32 ids are unchanged).
+``eval-<split>/`` inside it.
+
+Device and precision: a job's requests carry the **requested** precision (``auto`` included)
+and device, so that the engine resolves them on the machine that runs the job (a submitit job
+on a GPU node gets bf16 there even when the table was planned on a CPU host). The id, and so
+the folder, must be known when the table is planned: it is computed with the precision the job
+is expected to run in on its target device (`trajbench.precision.resolve_for_target`: `resolve`
+where that device is present; ``auto`` for a CUDA target this host lacks is taken as bf16, an
+assumption the plan states), kept as `Job.precision`. A job that then runs in another precision
+keeps its planned folder; the run records what ran (``config.json``, ``metrics.json``, the
+store's provenance), `Job.ran_precision` reads it back, and the table header states it. A tf32
+or bf16 job's id differs from its fp32 twin's (fp32 ids are unchanged).
 """
 
 from __future__ import annotations
 
+import json
 from dataclasses import asdict, dataclass, field, is_dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from trajbench.engine.requests import EvalRequest, TrainRequest
+from trajbench.engine.requests import EvalRequest, TrainRequest, check_device, check_workers
 from trajbench.evaluation.results import EvalMetrics
 from trajbench.experiments.specs import Row, Scale, TableSpec
 
@@ -44,10 +55,29 @@ class Job:
     run_dir: Path
     evaluation: EvalRequest
     training: TrainRequest | None = None
+    #: the concrete precision the id was computed with (what the job is expected to run in)
+    precision: str = "fp32"
 
     @property
     def trains(self) -> bool:
         return self.training is not None
+
+    def ran_precision(self) -> str | None:
+        """The precision this job ran in, as its outputs record it: the training run's
+        (``metrics.json`` ``precision``) and the evaluation's (provenance ``extra.precision``);
+        ``"<train> training, <eval> evaluation"`` when they differ; None before the job is done
+        or where nothing is recorded."""
+        if not self.is_done():
+            return None
+        evaluated = _read_json(self.metrics_path).get("provenance", {}).get("extra", {})
+        ran_eval = evaluated.get("precision")
+        if self.training is None:
+            return ran_eval
+        ran_train = _read_json(self.run_dir / "metrics.json").get("precision") or \
+            evaluated.get("train_precision")
+        if ran_train is None or ran_eval is None or ran_train == ran_eval:
+            return ran_train or ran_eval
+        return f"{ran_train} training, {ran_eval} evaluation"
 
     @property
     def eval_dir(self) -> Path:
@@ -94,6 +124,14 @@ class Job:
             row.predictor, row.overrides)
 
 
+def _read_json(path: Path) -> dict[str, Any]:
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return {}
+    return data if isinstance(data, dict) else {}
+
+
 def resolved_config(predictor: str, overrides: dict[str, Any]) -> dict[str, Any]:
     """The predictor's full config (defaults plus `overrides`) as a dict."""
     from trajbench.registry import PREDICTORS
@@ -116,8 +154,30 @@ def _has_parameters(predictor: str, overrides: dict[str, Any]) -> bool:
     return any(p.requires_grad for p in model.parameters())
 
 
+@dataclass(frozen=True)
+class Runtime:
+    """What every request of a table carries besides the recipe: the requested precision and
+    device, the DataLoader workers (None: the device's default) and progress bars; `planned` is
+    the concrete precision the ids are computed with."""
+
+    precision: str = "fp32"
+    device: str = "auto"
+    workers: int | None = None
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        check_device(self.device)
+        check_workers(self.workers)
+
+    @property
+    def planned(self) -> str:
+        from trajbench.precision import resolve_for_target
+
+        return resolve_for_target(self.precision, self.device)
+
+
 def _training_job(row: Row, seed: int, source: DataSource, scale: Scale, split: str,
-                  workdir: Path, progress: bool, precision: str = "fp32") -> Job:
+                  workdir: Path, runtime: Runtime, planned: str) -> Job:
     from trajbench.engine.api import resolve_train
     from trajbench.engine.runs import run_hash
 
@@ -128,17 +188,20 @@ def _training_job(row: Row, seed: int, source: DataSource, scale: Scale, split: 
         out=Path(), options=dict(source.options), overrides=dict(row.overrides),
         epochs=scale.epochs, batch_size=scale.batch_size, lr_milestones=lr_milestones,
         lr_values=lr_values, limit_train=source.limit_train, limit_val=source.limit_val,
-        cache=cache, progress=progress, precision=precision)
-    run_id = run_hash(resolve_train(request, world_size=1))
+        cache=cache, progress=runtime.progress, precision=runtime.precision,
+        device=runtime.device, workers=runtime.workers)
+    run_id = run_hash(resolve_train(request, world_size=1, precision=planned))
     run_dir = workdir / "runs" / f"{_slug(row.predictor)}-s{seed}-{run_id}"
     evaluation = EvalRequest(out=run_dir / f"eval-{split}", split=split, run=run_dir,
-                             cache=cache, progress=progress, precision=precision)
+                             cache=cache, progress=runtime.progress,
+                             precision=runtime.precision, device=runtime.device,
+                             workers=runtime.workers)
     return Job(run_id, row.predictor, resolved_config(row.predictor, row.overrides), seed,
-               run_dir, evaluation, replace(request, out=run_dir))
+               run_dir, evaluation, replace(request, out=run_dir), planned)
 
 
 def _evaluation_job(row: Row, source: DataSource, split: str, workdir: Path,
-                    progress: bool, precision: str = "fp32") -> Job:
+                    runtime: Runtime, planned: str) -> Job:
     from trajbench.engine.api import evaluation_id, horizon_overrides
     from trajbench.engine.data import data_fingerprint
     from trajbench.features.config import FeatureConfig
@@ -151,35 +214,39 @@ def _evaluation_job(row: Row, source: DataSource, split: str, workdir: Path,
                              horizon_overrides(row.predictor, dict(row.overrides), layout))
     job_id = evaluation_id(row.predictor, config, FeatureConfig.for_dataset(layout).to_dict(),
                            data_fingerprint(adapter, source.root, split, limit), 0, split,
-                           precision)
+                           planned)
     run_dir = workdir / "runs" / f"{_slug(row.predictor)}-s0-{job_id}"
     evaluation = EvalRequest(
         out=run_dir / f"eval-{split}", split=split, predictor=row.predictor,
         dataset=source.dataset, root=source.root, options=dict(source.options),
-        overrides=dict(row.overrides), limit=limit, cache=workdir / "cache", progress=progress,
-        precision=precision)
+        overrides=dict(row.overrides), limit=limit, cache=workdir / "cache",
+        progress=runtime.progress, precision=runtime.precision, device=runtime.device,
+        workers=runtime.workers)
     return Job(job_id, row.predictor, resolved_config(row.predictor, row.overrides), 0, run_dir,
-               evaluation)
+               evaluation, precision=planned)
 
 
 def plan(spec: TableSpec, source: DataSource, scale: Scale, workdir: Path,
-         seeds: int | None = None, progress: bool = True, precision: str = "fp32") -> list[Job]:
+         seeds: int | None = None, progress: bool = True, precision: str = "fp32",
+         device: str = "auto", workers: int | None = None) -> list[Job]:
     """The jobs of `spec`: learned rows once per seed, parameter-free rows once (seed 0).
 
     Rows whose overrides resolve to the same config (an ensemble row and its single-model row)
-    share jobs. `precision` is concrete (``fp32`` / ``bf16``: `trajbench.precision.resolve`)."""
-    if precision not in ("fp32", "bf16"):
-        raise ValueError(f"plan needs a concrete precision (fp32 or bf16), not {precision!r}")
+    share jobs. Every request carries `precision` as asked (``auto`` too), `device` and
+    `workers`; the ids are computed with the precision expected on `device`
+    (`Runtime.planned`, module docstring)."""
+    runtime = Runtime(precision, device, workers, progress)
+    planned = runtime.planned  # also checks the precision's name
     n_seeds = seeds or spec.seeds
     workdir = Path(workdir)
     jobs: dict[str, Job] = {}
     for row in spec.rows:
         if _has_parameters(row.predictor, row.overrides):
             for seed in range(n_seeds):
-                job = _training_job(row, seed, source, scale, spec.split, workdir, progress,
-                                    precision)
+                job = _training_job(row, seed, source, scale, spec.split, workdir, runtime,
+                                    planned)
                 jobs.setdefault(job.id, job)
         else:
-            job = _evaluation_job(row, source, spec.split, workdir, progress, precision)
+            job = _evaluation_job(row, source, spec.split, workdir, runtime, planned)
             jobs.setdefault(job.id, job)
     return list(jobs.values())

@@ -51,37 +51,58 @@ class ReproduceSetup:
     #: where tables are written (None: ``workdir/results``; never into the installed package)
     results: Path | None = None
     progress: bool = True
-    #: of every run and evaluation: ``fp32``, ``bf16`` or ``auto`` (`run_precision`); None: the
-    #: scale's (`Scale.precision`)
+    #: of every run and evaluation: ``fp32``, ``tf32``, ``bf16`` or ``auto``, carried by the
+    #: jobs as asked (resolved where each runs); None: the scale's (`Scale.precision`)
     precision: str | None = None
+    #: of every run and evaluation: ``auto``, ``cpu``, ``cuda`` or ``cuda:N``
+    device: str = "auto"
+    #: DataLoader workers of every run and evaluation (None: the device's default)
+    workers: int | None = None
+
+    def __post_init__(self) -> None:
+        from trajbench.engine.requests import check_device, check_workers
+        from trajbench.precision import PRECISIONS
+
+        if self.precision is not None and self.precision not in PRECISIONS:
+            raise ValueError(f"unknown precision {self.precision!r}; use one of "
+                             f"{', '.join(PRECISIONS)}")
+        check_device(self.device)
+        check_workers(self.workers)
 
     @property
     def results_dir(self) -> Path:
         return Path(self.results) if self.results is not None else Path(self.workdir) / "results"
 
     @property
-    def run_precision(self) -> str:
-        """The concrete precision of the jobs: ``auto`` resolved on this machine (for the
-        training device, CUDA when available), where the table is planned; a cluster whose
-        nodes differ from this machine should be given ``fp32`` or ``bf16`` explicitly."""
-        from trajbench.precision import resolve
-
-        return resolve(self.requested_precision, "auto")
+    def requested_precision(self) -> str:
+        """``precision``, or the scale's when none was given (what the jobs' requests carry)."""
+        return self.precision if self.precision is not None else self.scale.precision
 
     @property
-    def requested_precision(self) -> str:
-        """``precision``, or the scale's when none was given."""
-        return self.precision if self.precision is not None else self.scale.precision
+    def planned_precision(self) -> str:
+        """The concrete precision the jobs' ids are computed with: the requested one as it is
+        expected to resolve on ``device`` (`trajbench.precision.resolve_for_target`; decided
+        here, where the table is planned, while each job resolves it again where it runs)."""
+        from trajbench.precision import resolve_for_target
+
+        return resolve_for_target(self.requested_precision, self.device)
+
+    @property
+    def assumption(self) -> str | None:
+        """What planning assumed about the target machine (None: nothing), for the plan."""
+        from trajbench.precision import target_assumption
+
+        return target_assumption(self.requested_precision, self.device)
 
     def stem(self, table: str) -> str:
         """The results file name (without suffix) of `table`: ``<table>-<dataset>-<scale>``,
-        with ``-<precision>`` added when the runs' precision is not what the scale's own
-        precision resolves to here (e.g. ``--precision bf16`` at the fp32 ``paper`` scale). The
-        header always states the precision."""
-        from trajbench.precision import resolve
+        with ``-<precision>`` added when the planned precision is not what the scale's own
+        precision is planned to (e.g. ``--precision bf16`` or ``tf32`` at the fp32 ``paper``
+        scale). The header always states the precision that ran."""
+        from trajbench.precision import resolve_for_target
 
-        precision = self.run_precision
-        default = resolve(self.scale.precision, "auto", warn=False)
+        default = resolve_for_target(self.scale.precision, self.device)
+        precision = self.planned_precision
         suffix = "" if precision == default else f"-{precision}"
         return f"{table}-{self.dataset}-{self.scale.name}{suffix}"
 
@@ -124,7 +145,8 @@ def table_jobs(spec: TableSpec, setup: ReproduceSetup) -> tuple[DataSource, list
     """The table's data source and every one of its jobs (finished or not)."""
     source = data_source(setup)
     return source, plan(spec, source, setup.scale, setup.workdir, setup.seeds, setup.progress,
-                        precision=setup.run_precision)
+                        precision=setup.requested_precision, device=setup.device,
+                        workers=setup.workers)
 
 
 def pending_requests(spec: TableSpec, setup: ReproduceSetup) -> list[TrainRequest | EvalRequest]:
@@ -141,6 +163,8 @@ def reproduce(table: str | Path | TableSpec, setup: ReproduceSetup,
     Returns ``(result, markdown path, json path)``."""
     spec = table if isinstance(table, TableSpec) else load_table(table)
     source, jobs = table_jobs(spec, setup)
+    if setup.assumption:
+        print(f"note: {setup.assumption}")
     outcomes: dict[Path, JobOutcome] = {}
     if not aggregate_only:
         outcomes = (launcher or LocalLauncher()).launch(jobs)
@@ -183,7 +207,7 @@ def curves_plot(ctx: AggregateContext, result: TableResult, metric: str,
     header = result.header
     which = "every seed" if ctx.spec.kind == "ensemble" else "first seed of each row"
     title = (f"val {metric}: {ctx.spec.name}, {header['dataset']}, {header['scale']}, "
-             f"{header['precision'].split(' ')[0]}, {which}")
+             f"{header['precision'].split(' ')[0].rstrip(':;')}, {which}")
     try:
         return plot_val_comparison(runs, out, metric=metric, floor=floor, title=title)
     except ValueError:  # a run without this metric in its log: no figure rather than a crash
@@ -266,10 +290,32 @@ def _learning(done: list[Job], metric: str = "min_fde_k6") -> tuple[float, float
 
 
 def _precision_note(precision: str) -> str:
-    """The header's precision line."""
+    """The header's words for one concrete precision."""
     if precision == "fp32":
         return "fp32"
+    if precision == "tf32":
+        return ("tf32 (TF32 matmuls and convolutions on CUDA, fp32 weights; not bit-comparable "
+                "with fp32; on a CPU the fp32 arithmetic)")
     return f"{precision} (autocast, fp32 weights and optimiser state; not bit-comparable with fp32)"
+
+
+def precision_header(planned: str, jobs: list[Job]) -> str:
+    """The header's precision line: what the finished jobs ran in (`Job.ran_precision`), the
+    planned precision while none has finished. One precision: its note; several: ``mixed:``
+    with each and its job count. A precision that differs from the planned one says so."""
+    counts: dict[str, int] = {}
+    for job in jobs:
+        ran = job.ran_precision()
+        if ran is not None:
+            counts[ran] = counts.get(ran, 0) + 1
+    if not counts:
+        return _precision_note(planned)
+    if len(counts) == 1:
+        ran = next(iter(counts))
+        text = _precision_note(ran) if ran in ("fp32", "tf32", "bf16") else ran
+        return text if ran == planned else f"{text}; planned {planned}"
+    listed = ", ".join(f"{p} ({n} job{'s' * (n != 1)})" for p, n in sorted(counts.items()))
+    return f"mixed: {listed}; planned {planned}"
 
 
 def training_revisions(jobs: list[Job]) -> str | None:
@@ -303,7 +349,8 @@ def _header(ctx: AggregateContext, setup: ReproduceSetup) -> dict[str, Any]:
         "lr_schedule": scale.describe_lr(),
         "batch_size": scale.batch_size,
         "seeds": seeds,
-        "precision": _precision_note(setup.run_precision),
+        "precision": precision_header(setup.planned_precision, ctx.jobs),
+        "device": setup.device,
         "runs": len(ctx.jobs),
         "hardware": hardware(),
         "git_revision": git_revision(),

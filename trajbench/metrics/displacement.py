@@ -144,11 +144,16 @@ def _reduce(
 
 
 def _prepare(
-    pred: Tensor, gt: Tensor, prob: Tensor | None, valid: Tensor | None, renormalize: bool
+    pred: Tensor, gt: Tensor, prob: Tensor | None, valid: Tensor | None, renormalize: bool,
+    check_values: bool = True,
 ) -> None:
     check_pred_gt(pred, gt, valid)
     if prob is not None:
-        check_prob(prob, pred.shape[0], pred.shape[1], renormalize)
+        if check_values:
+            check_prob(prob, pred.shape[0], pred.shape[1], renormalize)
+        elif tuple(prob.shape) != tuple(pred.shape[:2]):
+            raise ValueError(f"prob must be [N, K] = {tuple(pred.shape[:2])}, got "
+                             f"{tuple(prob.shape)}")
 
 
 def displacement_metrics(
@@ -160,6 +165,7 @@ def displacement_metrics(
     valid: Tensor | None = None,
     miss_threshold: float = MISS_THRESHOLD,
     renormalize: bool = True,
+    check_prob_values: bool = True,
 ) -> dict[str, Tensor]:
     """Every single-agent metric at once, sharing one pass of the error kernel.
 
@@ -171,13 +177,16 @@ def displacement_metrics(
         valid: optional ``[N, T]`` bool ground-truth validity.
         miss_threshold: FDE above which the best mode is a miss (m).
         renormalize: renormalise the kept probabilities (AV1) or use them as given (AV2).
+        check_prob_values: check ``prob``'s values (finite, in range: `check_prob`, a host
+            sync on a GPU); False leaves that to a caller that reads ``prob`` back anyway
+            (`trajbench.engine.validate`), the shapes are still checked.
 
     Returns:
         ``{name: [N]}`` with the names of :data:`BASE_KEYS` and, given ``prob``,
         :data:`PROB_KEYS`. For a sequence ``k`` every name gets the suffix ``_k{k}``
         (``min_fde_k6``, ``min_fde_k1``, ...).
     """
-    _prepare(pred, gt, prob, valid, renormalize)
+    _prepare(pred, gt, prob, valid, renormalize, check_prob_values)
     ks = [k] if isinstance(k, int) else list(k)
     if not ks or min(ks) < 1:
         raise ValueError(f"k must be >= 1, got {k}")

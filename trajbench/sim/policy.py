@@ -99,7 +99,8 @@ class PredictAndCommitPolicy:
         model: any predictor (evaluation mode is set here).
         replan: time steps committed per forecast (N, default 10); a multiple of the env's
             ``action_steps``, at most the predictor's horizon.
-        device: where the forward runs.
+        device: where the forward runs: a `torch.device`, or a ``--device`` name (``auto``,
+            ``cpu``, ``cuda``, ``cuda:N``; `trajbench.engine.distributed.pick_device`).
         feature_config: the feature layout (default: the dataset preset of the scene).
 
     ``forwards`` counts the model calls and ``fallbacks`` the agents the features dropped (they
@@ -110,6 +111,10 @@ class PredictAndCommitPolicy:
                  feature_config: FeatureConfig | None = None) -> None:
         if replan < 1:
             raise ValueError(f"replan must be >= 1, got {replan}")
+        if not isinstance(device, torch.device):
+            from trajbench.engine.distributed import env_world, pick_device
+
+            device = pick_device(device, env_world()[2])
         self.model = model.eval().to(device)
         self.replan = replan
         self.device = device
@@ -146,8 +151,11 @@ class PredictAndCommitPolicy:
         with torch.no_grad():
             batch = batch.to(self.device)
             forecast = self.model(batch)
-            city = forecast_to_city(forecast, batch)[0].cpu().numpy()  # [A, K, T, 2]
-            probs = forecast.probs[0].detach().cpu().numpy()  # [A, K]
+            city_t = forecast_to_city(forecast, batch)[0].double()  # [A, K, T, 2]
+            a, k, t = city_t.shape[:3]
+            both = torch.cat([city_t.reshape(a, k, 2 * t), forecast.probs[0].detach().double()
+                              .reshape(a, k, 1)], dim=-1).cpu().numpy()  # one copy
+            city, probs = both[..., :-1].reshape(a, k, t, 2), both[..., -1]  # [A, K, T, 2], [A, K]
         self.forwards += 1
         if city.shape[2] < self.replan:
             raise ValueError(f"the predictor forecasts {city.shape[2]} steps, fewer than the "

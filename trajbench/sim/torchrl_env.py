@@ -35,8 +35,16 @@ GROUP = "agents"
 
 
 def make_torchrl_env(env: ClosedLoopEnv, device: str | torch.device = "cpu"):
-    """`env` wrapped as a torchrl ``PettingZooWrapper`` with the options of the module docstring."""
+    """`env` wrapped as a torchrl ``PettingZooWrapper`` with the options of the module docstring.
+
+    `device`: where the wrapper's TensorDicts live (the environment itself is NumPy); a
+    ``--device`` name goes through `trajbench.engine.distributed.pick_device`."""
     from torchrl.envs import PettingZooWrapper
+
+    if not isinstance(device, torch.device):
+        from trajbench.engine.distributed import env_world, pick_device
+
+        device = pick_device(device, env_world()[2])
 
     with warnings.catch_warnings():  # torchrl warns for any pettingzoo other than 1.24.3
         warnings.filterwarnings("ignore", message="PettingZoo in TorchRL is tested")
