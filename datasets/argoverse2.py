@@ -95,6 +95,10 @@ class Av2Adapter(DatasetAdapter):
             raise FileNotFoundError(f"{folder}: no */scenario_*.parquet files (Argoverse 2 layout)")
         return files
 
+    def input_files(self, path: Path) -> list[Path]:
+        """The scenario parquet and the map JSON beside it."""
+        return av2_input_files(path)
+
     def handles(self, path: Path) -> bool:
         """An AV2 scenario file: ``scenario_<id>.parquet``."""
         path = Path(path)
@@ -167,6 +171,13 @@ def build_scene(
     )
     timestamps = timestamps_ns.astype(np.float64) * 1e-9
     return Scene(meta=meta, tracks=tracks, map=scene_map, timestamps=timestamps)
+
+
+def av2_input_files(path: Path) -> list[Path]:
+    """``scenario_<id>.parquet`` and its ``log_map_archive_<id>.json`` (what `load` reads)."""
+    path = Path(path)
+    scenario_id = path.stem.removeprefix("scenario_")
+    return [path, path.with_name(f"log_map_archive_{scenario_id}.json")]
 
 
 def load_with_av2(path: Path, map_path: Path, split: str) -> Scene:

@@ -68,6 +68,14 @@ class SyntheticAdapter(DatasetAdapter):
     def scenario_files(self, root: Path, split: str) -> list[Path]:
         return self._delegate(Path(root), split).scenario_files(root, split)
 
+    def input_files(self, path: Path) -> list[Path]:
+        """As the delegate of the file's format: AV2 parquet + map JSON, or the AV1 CSV."""
+        if Path(path).suffix == ".parquet":
+            from trajbench.datasets.argoverse2 import av2_input_files
+
+            return av2_input_files(path)
+        return [Path(path)]
+
     def data_format(self, root: Path, split: str) -> str:
         return self._delegate(Path(root), split).name
 

@@ -53,6 +53,14 @@ class DatasetAdapter(abc.ABC):
         ``trajbench inspect`` asks the registered adapters in turn). Default: no."""
         return False
 
+    def input_files(self, path: Path) -> list[Path]:
+        """The files whose content the features of scenario `path` are read from (their sizes
+        and modification times key the feature cache, `trajbench.data.preprocess`). Default:
+        `path` itself; an adapter that reads a per-scenario sidecar (AV2's map JSON) adds it.
+        Files shared by many scenarios (AV1's city maps) are not listed: the adapter's options
+        (`fingerprint`) name them."""
+        return [Path(path)]
+
     def scenario_id(self, path: Path, split: str | None = None) -> str:
         """The scenario id the file `path` holds: ``load(path, split).meta.scenario_id``.
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 from typing import Any, ClassVar
 
@@ -113,6 +114,13 @@ class DGFNetConfig:
             raise ValueError("tile_rows must be >= 0 (0: one tile per size class) or null")
         if not self.bucket_ratio >= 1.0:
             raise ValueError("bucket_ratio must be >= 1")
+        if not (self.tau > 0 and math.isfinite(self.tau)):
+            raise ValueError(f"tau must be a positive distance in metres (the difficulty "
+                             f"threshold), got {self.tau}")
+        for name in ("loss_reg_coef", "loss_cls_coef", "loss_first_stage_coef"):
+            value = getattr(self, name)
+            if not (value >= 0 and math.isfinite(value)):
+                raise ValueError(f"{name} must be a finite weight >= 0, got {value}")
 
     @property
     def first_stage(self) -> bool:

@@ -260,7 +260,10 @@ def test_read_shard_metadata(av2_scenes, tmp_path):
     write_shard(path, files, av2_scenes[:3], failures)
     meta = read_shard_metadata(path)
     assert meta == {"files": files, "scenes": [m for m, _ in av2_scenes[:3]],
-                    "failures": failures}
+                    "failures": failures, "stamps": None}  # written without file stamps
+    stamps = ["10:1", "11:2", "12:3", "missing"]
+    write_shard(path, files, av2_scenes[:3], failures, stamps)
+    assert read_shard_metadata(path)["stamps"] == stamps
     assert read_shard_metadata(tmp_path / "missing.safetensors") is None
     data = path.read_bytes()
     for cut in (4, 200, len(data) - 10):  # partial files

@@ -55,6 +55,9 @@ def main(argv: list[str] | None = None) -> int:
         message = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
         print(f"error: {message}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # Ctrl-C: the checkpoints and shards written so far are whole
+        print("\ninterrupted; rerun the same command to resume", file=sys.stderr)
+        return 130
 
 
 def _silence_stdout() -> None:

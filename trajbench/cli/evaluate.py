@@ -103,7 +103,7 @@ def cmd_score(args: argparse.Namespace) -> int:
     adapter = build_adapter(args.dataset, adapter_options(args))
     result = score_split(store, adapter, Path(args.root), args.split, args.protocol,
                          allow_partial=args.allow_partial, source=str(path),
-                         progress=not args.no_progress)
+                         progress=not args.no_progress, renormalize=args.renormalize)
     _write_json(args.json, result)
     print(score_summary(result))
     return 0
@@ -124,7 +124,7 @@ def _score_submission(args: argparse.Namespace) -> int:
     result = score_submission(args.submission, args.dataset, Path(args.root), args.split,
                               adapter_options(args), args.protocol,
                               allow_partial=args.allow_partial or args.partial,
-                              progress=not args.no_progress)
+                              progress=not args.no_progress, renormalize=args.renormalize)
     _write_json(args.json, result)
     print(score_summary(result))
     return 0
@@ -208,6 +208,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--protocol", choices=("av1", "av2", "av2_multi"),
                    help="default: from the data format (av1, or av2 single-agent); for a "
                         "submission av1 for .h5, av2_multi when a scenario has several tracks")
+    p.add_argument("--renormalize", action="store_true",
+                   help="divide each forecast's probabilities by their sum before scoring "
+                        "(av2 uses them as given and otherwise refuses sums off 1; av1 "
+                        "renormalises the top-k anyway); recorded as 'renormalized'")
     p.add_argument("--json", help="also write the full result here")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_score)

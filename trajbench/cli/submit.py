@@ -34,7 +34,8 @@ def cmd_submit(args: argparse.Namespace) -> int:
               f"split's scenario list and scored tracks")
     report = write_submission(store, args.out, args.format, args.multi_world, expected,
                               tie_break=args.break_ties, prob_edit=args.av1_prob_edit,
-                              max_shown=args.max_problems, source=str(source))
+                              max_shown=args.max_problems, source=str(source),
+                              renormalize=args.renormalize)
     print(report.summary())
     return 0
 
@@ -61,6 +62,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--av1-prob-edit", action="store_true",
                    help="av1: apply DGFNet's test-time probability post-editing (reference "
                         "section 6.1); off by default")
+    p.add_argument("--renormalize", action="store_true",
+                   help="divide every submitted probability vector by its sum (default: they "
+                        "must sum to 1)")
     p.add_argument("--max-problems", type=int, default=10, help="problems listed in full")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_submit)

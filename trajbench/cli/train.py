@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
-import sys
 from pathlib import Path
 
 from trajbench.cli.options import (
@@ -30,11 +28,13 @@ examples:
   torchrun --nproc_per_node 4 -m trajbench train ... --batch-size 16   (global batch, 4 per GPU)
 
 outputs in RUN_DIR: config.json (spec + run id), log.jsonl (per step and per epoch), last.pt,
-best.pt (lowest val brier-minFDE, K=6), epoch_XXX.pt (20/40/60/80 %), val_last.json /
-val_best.json (per-scenario focal metrics), metrics.json and DONE. Re-running the same command
-resumes an interrupted run from last.pt (or, when last.pt is damaged, from the newest checkpoint
-that loads, and says which) and does nothing for a finished one. Epochs are numbered from 0 in
-every file.
+best.pt (lowest finite val brier-minFDE, K=6), epoch_XXX.pt (20/40/60/80 %), val_last.json /
+val_best.json (per-scenario focal metrics), metrics.json and DONE. The JSON files are strict: a
+non-finite value is null, listed under non_finite_values; an epoch whose val brier-minFDE is not
+finite is never best (listed under non_finite_epochs in metrics.json). Re-running the same
+command resumes an interrupted run from last.pt (or, when last.pt is damaged, from the newest
+checkpoint that loads, and says which) and does nothing for a finished one. Epochs are numbered
+from 0 in every file.
 """
 
 _DEFAULTS = TrainRequest(predictor="", dataset="", root=Path(), seed=0, out=Path())
@@ -90,6 +90,7 @@ def train_argv(request: TrainRequest) -> list[str]:
 
 def cmd_train(args: argparse.Namespace) -> int:
     from trajbench.engine import train
+    from trajbench.evaluation.results import dumps_strict
 
     result = train(train_request(args))
     if not result.is_main:
@@ -104,12 +105,18 @@ def cmd_train(args: argparse.Namespace) -> int:
               f"metrics.json and log.jsonl): brier-minFDE(6) {best['brier_min_fde_k6']:.4f}"
               f"  minFDE(6) {best['min_fde_k6']:.4f}  minADE(6) {best['min_ade_k6']:.4f}"
               f"  MR(6) {best['miss_k6']:.4f}  (n={best['n']})")
+    else:
+        print(f"  no best epoch: no eligible epoch had a finite val {m.get('best_metric')}")
+    if m.get("non_finite_epochs"):
+        print(f"  val {m.get('best_metric')} not finite at epoch(s) "
+              f"{', '.join(map(str, m['non_finite_epochs']))} (never best; null in the JSON "
+              "files, listed under non_finite_values)")
     if not result.skipped:
-        print(f"  wrote {result.run_dir / 'config.json'}, log.jsonl, last.pt, best.pt, "
+        best_pt = "best.pt, " if m.get("best") else ""
+        print(f"  wrote {result.run_dir / 'config.json'}, log.jsonl, last.pt, {best_pt}"
               "metrics.json")
     if args.json:
-        json.dump({k: v for k, v in m.items() if k != "history"}, sys.stdout, indent=2)
-        print()
+        print(dumps_strict({k: v for k, v in m.items() if k != "history"}, indent=2))
     return 0
 
 

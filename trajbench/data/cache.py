@@ -112,8 +112,25 @@ def cache_version(adapter_fingerprint: str, config: FeatureConfig) -> str:
 
 
 def inputs_digest(files: list[str], shard_size: int) -> str:
-    """Hash of the input file list and the sharding (a ``--limit`` run gets its own cache)."""
+    """Hash of the input file list and the sharding (a ``--limit`` run gets its own cache).
+    The files' contents are keyed per shard instead (`file_stamp`), so that a changed file
+    rebuilds its shard only."""
     return stable_digest([files, shard_size], 8)
+
+
+def file_stamp(paths: list[Path]) -> str:
+    """``size:mtime_ns`` of each of `paths` (``missing`` for an absent one), joined by ``|``:
+    what a shard records of each scenario's input files; any change of a file's size or
+    modification time (an edit, a copy over it) changes the stamp."""
+    parts = []
+    for path in paths:
+        try:
+            st = Path(path).stat()
+        except OSError:
+            parts.append("missing")
+            continue
+        parts.append(f"{st.st_size}:{st.st_mtime_ns}")
+    return "|".join(parts)
 
 
 def shard_path(cache_dir: Path, index: int) -> Path:
@@ -125,8 +142,10 @@ def write_shard(
     files: list[str],
     scenes: list[tuple[dict[str, Any], dict[str, np.ndarray]]],
     failures: list[dict[str, str]],
+    stamps: list[str] | None = None,
 ) -> None:
-    """Write one shard atomically (temp file + rename). ``scenes`` are (meta, arrays) pairs."""
+    """Write one shard atomically (temp file + rename). ``scenes`` are (meta, arrays) pairs;
+    ``stamps`` the `file_stamp` of each of ``files`` as they were read."""
     schemas: list[list[list[Any]]] = []
     cctx = _compressor()
     frames = [_encode_scene(arrays, schemas, cctx) for _, arrays in scenes]
@@ -145,6 +164,8 @@ def write_shard(
         "failures": json.dumps(failures),
         "schemas": json.dumps(schemas, separators=(",", ":")),
     }
+    if stamps is not None:
+        metadata["stamps"] = json.dumps(stamps)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = temp_path(path)
     save_safetensors(tensors, tmp, metadata)
@@ -302,9 +323,10 @@ def _format_error(path: Path, found: Any) -> str:
 
 
 def read_shard_metadata(path: Path) -> dict[str, Any] | None:
-    """``{"files", "scenes", "failures"}`` of a shard (the input files, the scenes' metadata
-    dicts, the failed files with their reason), or None if it is missing, partial, unreadable or
-    of another format."""
+    """``{"files", "scenes", "failures", "stamps"}`` of a shard (the input files, the scenes'
+    metadata dicts, the failed files with their reason, the files' `file_stamp` s or None for a
+    shard written before stamps), or None if it is missing, partial, unreadable or of another
+    format."""
     try:
         header = _read_header(path)
         raw = header.get("__metadata__") or {}
@@ -314,8 +336,9 @@ def read_shard_metadata(path: Path) -> dict[str, Any] | None:
         with open(path, "rb") as f:
             f.seek(header["__data_start__"] + lo)
             scenes = json.loads(_decompress(f.read(hi - lo)))
+        stamps = json.loads(raw["stamps"]) if "stamps" in raw else None
         return {"files": json.loads(raw["files"]), "scenes": scenes,
-                "failures": json.loads(raw["failures"])}
+                "failures": json.loads(raw["failures"]), "stamps": stamps}
     except (OSError, ValueError, KeyError, TypeError, zstandard.ZstdError):
         return None
 

@@ -7,8 +7,12 @@ is recorded in its shard with the file and the reason and skipped; the run conti
 set-up (`DatasetConfigError` such as a missing AV1 map, `OSError`, `MemoryError`) stops the run
 without writing the shard, so that the resumed run retries it. Re-running with the same
 arguments skips every shard already written, so a run killed at any point (even ``kill -9``)
-resumes where it stopped. ``index.json`` is written last and marks the cache complete. Worker
-processes die with the parent (`die_with_parent`): a killed run leaves no orphans writing on.
+resumes where it stopped. A shard counts as written only while its inputs are unchanged: each
+shard records the size and modification time of every scenario's input files
+(`DatasetAdapter.input_files`, `trajbench.data.cache.file_stamp`), and a shard whose files
+changed since is rebuilt (the report lists those files, `PreprocessReport.changed`).
+``index.json`` is written last and marks the cache complete. Worker processes die with the
+parent (`die_with_parent`): a killed run leaves no orphans writing on.
 """
 
 from __future__ import annotations
@@ -36,6 +40,7 @@ from trajbench.adapter import DatasetAdapter, DatasetConfigError
 from trajbench.data.cache import (
     cache_version,
     code_version,
+    file_stamp,
     inputs_digest,
     read_shard_metadata,
     shard_path,
@@ -44,6 +49,7 @@ from trajbench.data.cache import (
 from trajbench.features.builder import build_primitives
 from trajbench.features.config import FeatureConfig
 from trajbench.io import atomic_write_text, remove_stale_temp_files
+from trajbench.locks import hold_cache
 from trajbench.scene import SceneError
 
 log = logging.getLogger(__name__)
@@ -100,6 +106,9 @@ class PreprocessReport:
     written_shards: int
     seconds: float
     failures: list[dict[str, str]] = field(default_factory=list)
+    #: input files whose size or modification time changed since their shard was written
+    #: (those shards were rebuilt); shards written before stamps count all their files
+    changed: list[str] = field(default_factory=list)
 
     @property
     def reasons(self) -> Counter:
@@ -113,6 +122,11 @@ class PreprocessReport:
             f"| shards written: {self.written_shards}, resumed: {self.resumed_shards} "
             f"| {self.seconds:.1f} s",
         ]
+        if self.changed:
+            shown = ", ".join(Path(f).name for f in self.changed[:5])
+            more = f" and {len(self.changed) - 5} more" if len(self.changed) > 5 else ""
+            lines.append(f"  inputs changed since the cache was written, their shards rebuilt: "
+                         f"{len(self.changed)} file(s): {shown}{more}")
         for reason, n in self.reasons.most_common():
             lines.append(f"  {n:6d} x {reason}")
         for failure in self.failures[:5]:
@@ -128,6 +142,8 @@ def _process_shard(
     """Worker: featurise `files` and write the shard at `out`; return (ok count, failures)."""
     scenes: list[tuple[dict[str, Any], dict]] = []
     failures: list[dict[str, str]] = []
+    # stamped before reading: a file changed while it is read is rebuilt on the next run
+    stamps = [file_stamp(adapter.input_files(Path(file))) for file in files]
     for file in files:
         try:
             feats = build_primitives(adapter.load(Path(file), split), config)
@@ -140,7 +156,7 @@ def _process_shard(
             failures.append({"source": file, "reason": f"unexpected {type(exc).__name__}: {exc}"})
             continue
         scenes.append((feats.meta, feats.arrays))
-    write_shard(Path(out), files, scenes, failures)
+    write_shard(Path(out), files, scenes, failures, stamps)
     return len(scenes), failures
 
 
@@ -168,6 +184,10 @@ def preprocess(
         limit: only the first `limit` files (smoke runs).
     """
     t0 = time.perf_counter()
+    for flag, value in (("--shard-size", shard_size), ("--workers", workers), ("--limit", limit)):
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int)
+                                  or value < 1):
+            raise ValueError(f"{flag} {value!r}: must be an integer >= 1")
     name = dataset_name or adapter.name
     files = [str(p) for p in adapter.scenario_files(Path(root), split)]
     config = config or FeatureConfig.for_dataset(adapter.data_format(Path(root), split))
@@ -175,62 +195,71 @@ def preprocess(
         files = files[:limit]
     version = cache_version(adapter.fingerprint(), config)
     cache_dir = Path(out) / f"{name}-{split}-{version}-{inputs_digest(files, shard_size)}"
-    (cache_dir / "shards").mkdir(parents=True, exist_ok=True)
-    (cache_dir / "index.json").unlink(missing_ok=True)  # complete again only when we finish
-    remove_stale_temp_files(cache_dir / "shards")
-    remove_stale_temp_files(cache_dir)
-    atomic_write_text(cache_dir / "config.json", json.dumps({
-        "dataset": name, "adapter": adapter.fingerprint(), "root": str(root), "split": split,
-        "feature_config": config.to_dict(), "code_version": code_version(),
-        "trajbench_version": trajbench.__version__, "num_files": len(files),
-        "shard_size": shard_size,
-    }, indent=2))
+    # one writer per cache folder: a second process (another eval, a torchrun rank's twin)
+    # waits here, then finds the shards written and resumes them
+    with hold_cache(cache_dir):
+        (cache_dir / "shards").mkdir(parents=True, exist_ok=True)
+        (cache_dir / "index.json").unlink(missing_ok=True)  # complete again only when we finish
+        remove_stale_temp_files(cache_dir / "shards")
+        remove_stale_temp_files(cache_dir)
+        atomic_write_text(cache_dir / "config.json", json.dumps({
+            "dataset": name, "adapter": adapter.fingerprint(), "root": str(root), "split": split,
+            "feature_config": config.to_dict(), "code_version": code_version(),
+            "trajbench_version": trajbench.__version__, "num_files": len(files),
+            "shard_size": shard_size,
+        }, indent=2))
 
-    chunks = [files[i : i + shard_size] for i in range(0, len(files), shard_size)]
-    todo, resumed = [], 0
-    for i, chunk in enumerate(chunks):
-        meta = read_shard_metadata(shard_path(cache_dir, i))
-        if meta is not None and meta["files"] == chunk:
-            resumed += 1
-        else:
+        chunks = [files[i : i + shard_size] for i in range(0, len(files), shard_size)]
+        todo, resumed, changed = [], 0, []
+        for i, chunk in enumerate(chunks):
+            meta = read_shard_metadata(shard_path(cache_dir, i))
+            if meta is None or meta["files"] != chunk:
+                todo.append(i)
+                continue
+            now = [file_stamp(adapter.input_files(Path(f))) for f in chunk]
+            if meta["stamps"] == now:
+                resumed += 1
+                continue
+            before = meta["stamps"] or [None] * len(chunk)
+            changed += [f for f, a, b in zip(chunk, before, now, strict=True) if a != b]
             todo.append(i)
 
-    pending = set(todo)
-    already = sum(len(c) for i, c in enumerate(chunks) if i not in pending)
-    bar = tqdm(total=len(files), initial=already, desc=f"preprocess {name}/{split}",
-               unit="scene", disable=not progress)
-    if workers <= 1 or len(todo) <= 1:
-        for i in todo:
-            _, fails = _process_shard(adapter, chunks[i], split, config,
-                                      str(shard_path(cache_dir, i)))
-            bar.update(len(chunks[i]))
-            bar.set_postfix(failed=len(fails))
-    else:
-        ctx = multiprocessing.get_context("fork" if os.name == "posix" else "spawn")
-        # forked workers inherit this process's objects: frozen, the workers' garbage
-        # collections skip them (and do not copy their pages on write)
-        gc.freeze()
-        pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
-                                   initializer=die_with_parent, initargs=(os.getpid(),))
-        try:
-            futures = {pool.submit(_process_shard, adapter, chunks[i], split, config,
-                                   str(shard_path(cache_dir, i))): i for i in todo}
-            for fut in as_completed(futures):
-                fut.result()
-                bar.update(len(chunks[futures[fut]]))
-        except BaseException:
-            pool.shutdown(wait=False, cancel_futures=True)
-            bar.close()
-            raise
-        finally:
-            gc.unfreeze()
-        pool.shutdown()
-    bar.close()
-    return _finish(cache_dir, chunks, resumed, len(todo), time.perf_counter() - t0)
+        pending = set(todo)
+        already = sum(len(c) for i, c in enumerate(chunks) if i not in pending)
+        bar = tqdm(total=len(files), initial=already, desc=f"preprocess {name}/{split}",
+                   unit="scene", disable=not progress)
+        if workers <= 1 or len(todo) <= 1:
+            for i in todo:
+                _, fails = _process_shard(adapter, chunks[i], split, config,
+                                          str(shard_path(cache_dir, i)))
+                bar.update(len(chunks[i]))
+                bar.set_postfix(failed=len(fails))
+        else:
+            ctx = multiprocessing.get_context("fork" if os.name == "posix" else "spawn")
+            # forked workers inherit this process's objects: frozen, the workers' garbage
+            # collections skip them (and do not copy their pages on write)
+            gc.freeze()
+            pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
+                                       initializer=die_with_parent, initargs=(os.getpid(),))
+            try:
+                futures = {pool.submit(_process_shard, adapter, chunks[i], split, config,
+                                       str(shard_path(cache_dir, i))): i for i in todo}
+                for fut in as_completed(futures):
+                    fut.result()
+                    bar.update(len(chunks[futures[fut]]))
+            except BaseException:
+                pool.shutdown(wait=False, cancel_futures=True)
+                bar.close()
+                raise
+            finally:
+                gc.unfreeze()
+            pool.shutdown()
+        bar.close()
+        return _finish(cache_dir, chunks, resumed, len(todo), time.perf_counter() - t0, changed)
 
 
 def _finish(cache_dir: Path, chunks: list[list[str]], resumed: int, written: int,
-            seconds: float) -> PreprocessReport:
+            seconds: float, changed: list[str]) -> PreprocessReport:
     """Read back every shard's metadata, write ``index.json`` and build the report."""
     shards, failures, ok = [], [], 0
     for i, chunk in enumerate(chunks):
@@ -248,4 +277,4 @@ def _finish(cache_dir: Path, chunks: list[list[str]], resumed: int, written: int
         "failures": failures,
     }, indent=1))
     return PreprocessReport(cache_dir, total, ok, len(failures), resumed, written, seconds,
-                            failures)
+                            failures, changed)

@@ -143,18 +143,27 @@ def _evaluate(request: EvalRequest, device: torch.device, precision: str) -> Eva
     out = Path(request.out)
     noted = {"deterministic": True} if request.deterministic else {}
     if request.run is not None:
-        model, info = load_model(request.run, request.checkpoint, device=device)
+        overrides = dict(request.overrides)
+        model, info = load_model(request.run, request.checkpoint, device=device,
+                                 overrides=overrides)
         spec = info.spec
-        adapter = build_adapter(spec.dataset, spec.options)
+        adapter = build_adapter(spec.dataset, {**spec.options, **request.options})
         root = Path(request.root or spec.root)
-        limit = request.limit if request.limit is not None else (
-            spec.limit_val if request.split == "val" else None)
+        limit = request.limit
+        if limit is None and request.split == "val" and spec.limit_val is not None:
+            limit = spec.limit_val
+            print(f"note: scoring the first {limit} val scenarios, as the run {request.run} "
+                  "was validated on (--limit N to change)")
+        changed = {"overrides": overrides} if overrides else {}
+        if request.options:
+            changed["options"] = {k: str(v) for k, v in request.options.items()}
         provenance = Provenance(spec.dataset, request.split, spec.predictor,
                                 run_id=info.run_id, checkpoint=str(info.checkpoint),
-                                config_hash=info.run_id,
+                                config_hash=stable_digest({"run": info.run_id, **changed}, 12)
+                                if changed else info.run_id,
                                 extra={"epoch": info.epoch, "seed": spec.seed,
                                        "precision": precision,
-                                       "train_precision": spec.precision, **noted})
+                                       "train_precision": spec.precision, **changed, **noted})
         cache = Path(request.cache) if request.cache else Path(request.run).resolve().parent / \
             "cache"
     else:

@@ -78,7 +78,7 @@ def prepare_split(adapter: DatasetAdapter, dataset: str, root: str | Path, split
     if report.succeeded == 0:
         raise ValueError(f"split {split!r} under {root}: no scenario could be preprocessed\n"
                          + report.summary())
-    if report.failed:
+    if report.failed or report.changed:
         print(report.summary())
     return PreparedSplit(Path(report.cache_dir), data_layout, report)
 

@@ -11,7 +11,9 @@ One call of `train_run` runs (or resumes, or skips) the run described by a `RunS
    (`trajbench.precision.autocast`: nothing for fp32, bf16 autocast otherwise), the loss and
    backward outside it on fp32 outputs; weights and Adam's state are fp32 either way;
 3. validation when the schedule says so (always on the final epoch); best = lowest
-   ``brier_min_fde_k6`` among eligible epochs;
+   ``brier_min_fde_k6`` among eligible epochs; an epoch whose ``brier_min_fde_k6`` is not finite
+   (inf / NaN) is never best (best stays the previous finite epoch, or none), which is said in a
+   printed line and listed in ``metrics.json`` under ``non_finite_epochs``;
 4. rank 0 writes ``best.pt`` (when improved), then ``last.pt``, then the milestone copy, each
    atomically; a kill at any moment resumes from the last complete epoch, and the log is cut
    back to that epoch.
@@ -19,6 +21,14 @@ One call of `train_run` runs (or resumes, or skips) the run described by a `RunS
 Resume: from ``last.pt``; when it does not load (damaged, another run's), from the newest
 checkpoint of the run that does (`trajbench.engine.runs.find_resume_checkpoint`), said in a
 printed line, a log record and the ``resumed_from`` entry of the next epoch line of the log.
+
+Only one process trains a run folder at a time: rank 0 holds ``RUN_DIR/.lock``
+(`trajbench.locks.hold`) for the whole `train_run`; a second ``trajbench train`` of the same
+folder fails in one line naming the holder's pid (`LockedError`, exit 2), on every rank.
+
+Every JSON file written here (``log.jsonl``, ``val_*.json``, ``metrics.json``) is strict JSON
+(`trajbench.evaluation.results.dumps_strict`): a non-finite float is ``null`` and the document's
+``non_finite_values`` key says where (`restore_non_finite` puts it back).
 """
 
 from __future__ import annotations
@@ -29,6 +39,8 @@ import logging
 import math
 import random
 import time
+from collections.abc import Iterator
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any, cast
@@ -57,10 +69,12 @@ from trajbench.engine.runs import (
 )
 from trajbench.engine.schedule import PolylineLR, ValSchedule, milestone_epochs
 from trajbench.engine.validate import BEST_METRIC, ValResult, validate
+from trajbench.evaluation.results import dumps_strict, restore_non_finite
 from trajbench.features.augment import MirrorMode
 from trajbench.features.config import FeatureConfig
 from trajbench.forecast import Predictor
 from trajbench.io import atomic_write_text, remove_stale_temp_files
+from trajbench.locks import LockedError, hold
 from trajbench.precision import autocast, upcast
 from trajbench.precision import resolve as resolve_precision
 from trajbench.registry import build_adapter
@@ -84,7 +98,8 @@ class TrainResult:
 
 
 class RunLog:
-    """Append-only JSONL log (rank 0), flushed per line; `truncate` drops epochs >= n."""
+    """Append-only JSONL log (rank 0), flushed per line, strict JSON (`dumps_strict`);
+    `truncate` drops epochs >= n."""
 
     def __init__(self, path: Path, enabled: bool) -> None:
         self.path, self.enabled = path, enabled
@@ -108,7 +123,7 @@ class RunLog:
             return
         if self._file is None:
             self._file = open(self.path, "a")  # noqa: SIM115 - kept open for the whole run
-        self._file.write(json.dumps(record) + "\n")
+        self._file.write(dumps_strict(record) + "\n")
         self._file.flush()
 
     def close(self) -> None:
@@ -210,21 +225,36 @@ def _say(level: int, message: str) -> None:
         logger.log(level, message)
 
 
+def non_finite_epochs(history: list[dict[str, Any]]) -> list[int]:
+    """The validated epochs of `history` whose `BEST_METRIC` is not finite (never best)."""
+    return [int(h["epoch"]) for h in history
+            if h.get("val") and not _finite(h["val"].get(BEST_METRIC))]
+
+
+def _finite(value: Any) -> bool:
+    return isinstance(value, int | float) and math.isfinite(value)
+
+
 def _finish(run_dir: Path, spec: RunSpec, state: TrainState, seconds: float) -> dict:
+    """Write ``metrics.json`` (strict JSON) and ``DONE``; ``best_epoch`` / ``best`` are None
+    when no eligible epoch had a finite `BEST_METRIC`."""
     history = state.history
     final = next((h for h in reversed(history) if h.get("val")), None)
     best = state.best
+    has_best = int(best["epoch"]) >= 0
     metrics = {
         "run_id": run_hash(spec), "predictor": spec.predictor, "dataset": spec.dataset,
         "seed": spec.seed, "epochs": spec.epochs, "precision": spec.precision,
         "best_metric": BEST_METRIC,
-        "best_epoch": best["epoch"], "best": best["metrics"],
+        "best_epoch": best["epoch"] if has_best else None,
+        "best": best["metrics"] if has_best else None,
+        "non_finite_epochs": non_finite_epochs(history),
         "final_epoch": final["epoch"] if final else None, "final": final["val"] if final else None,
         "train_loss_final": history[-1]["train_loss"] if history else None,
         "history": [{k: v for k, v in h.items() if k != "seconds"} for h in history],
         "seconds": seconds,
     }
-    atomic_write_text(run_dir / "metrics.json", json.dumps(metrics, indent=2))
+    atomic_write_text(run_dir / "metrics.json", dumps_strict(metrics, indent=2))
     atomic_write_text(run_dir / "DONE", run_hash(spec) + "\n")
     return metrics
 
@@ -293,6 +323,9 @@ def train_run(spec: RunSpec, run_dir: str | Path, *, workdir: str | Path | None 
         keep_milestones: keep ``epoch_XXX.pt`` copies at 20/40/60/80 % of the epochs.
         force: discard a run folder that belongs to another spec instead of refusing.
         info: an already initialised process group (default: from the torchrun environment).
+
+    Raises `LockedError` (on every rank) when another process holds `run_dir` (module
+    docstring).
     """
     t0 = time.perf_counter()
     run_dir = Path(run_dir).resolve()
@@ -305,14 +338,33 @@ def train_run(spec: RunSpec, run_dir: str | Path, *, workdir: str | Path | None 
             torch.set_num_threads(int(threads))
         if num_workers is None:
             num_workers = D.default_workers(info.device)
-        result = _train(spec, run_dir, Path(workdir) if workdir else run_dir.parent,
-                        Path(cache_root) if cache_root else None, threads, progress,
-                        keep_milestones, force, num_workers, info, t0)
+        with _hold_run_dir(run_dir, info):
+            result = _train(spec, run_dir, Path(workdir) if workdir else run_dir.parent,
+                            Path(cache_root) if cache_root else None, threads, progress,
+                            keep_milestones, force, num_workers, info, t0)
         result.is_main = info.is_main
         return result
     finally:
         if own_group:
             dist.shutdown(info)
+
+
+@contextmanager
+def _hold_run_dir(run_dir: Path, info: dist.DistInfo) -> Iterator[None]:
+    """Rank 0 holds `run_dir` (`trajbench.locks.hold`) for the block; when another process
+    holds it, every rank raises the same `LockedError` (the others never take the lock, so
+    they cannot deadlock on it)."""
+    with ExitStack() as stack:
+        refusal: str | None = None
+        if info.is_main:
+            try:
+                stack.enter_context(hold(run_dir, "training"))
+            except LockedError as exc:
+                refusal = str(exc)
+        refusal = dist.broadcast_object(info, refusal)
+        if refusal is not None:
+            raise LockedError(refusal)
+        yield
 
 
 def _claim_run_dir(spec: RunSpec, run_dir: Path, force: bool, info: dist.DistInfo) -> None:
@@ -332,7 +384,7 @@ def _train(spec: RunSpec, run_dir: Path, workdir: Path, cache_root: Path | None,
     run_id = run_hash(spec)
     _claim_run_dir(spec, run_dir, force, info)
     if is_done(run_dir):
-        metrics = json.loads((run_dir / "metrics.json").read_text())
+        metrics = restore_non_finite(json.loads((run_dir / "metrics.json").read_text()))
         return TrainResult(run_dir, run_id, metrics, True, time.perf_counter() - t0)
     cache_root = cache_root or workdir / "cache"
     main = info.is_main
@@ -452,9 +504,15 @@ def _run_epoch(ctx: TrainContext, state: TrainState, epoch: int) -> dict[str, An
         summary["val"] = val.metrics
         value = val.metrics.get(BEST_METRIC, math.nan)
         best = state.best
-        better = math.isfinite(value) and (not math.isfinite(best["value"])
-                                           or value < best["value"])
-        if ctx.schedule.eligible(epoch, spec.epochs) and (best["epoch"] < 0 or better):
+        if not _finite(value):  # never best: best stays the previous finite epoch, or none
+            summary["non_finite"] = True
+            if info.is_main:
+                kept = (f"best stays epoch {best['epoch']}" if best["epoch"] >= 0
+                        else "no best epoch yet")
+                _say(logging.WARNING, f"epoch {epoch}: validation {BEST_METRIC} is {value} "
+                                      f"(not finite), not a candidate for best; {kept}")
+        elif ctx.schedule.eligible(epoch, spec.epochs) and (
+                best["epoch"] < 0 or not math.isfinite(best["value"]) or value < best["value"]):
             state.best = {"epoch": epoch, "value": float(value), "metrics": val.metrics}
             summary["new_best"] = True
         if ctx.board is not None:
@@ -546,7 +604,7 @@ def _checkpoint(ctx: TrainContext, state: TrainState, summary: dict[str, Any]) -
         "history": state.history, "world_size": spec.world_size, "rng": _rng_record(),
     }
     if scenarios is not None:
-        text = json.dumps(scenarios)
+        text = dumps_strict(scenarios)
         if summary.get("new_best"):
             atomic_write_text(run_dir / "val_best.json", text)
         atomic_write_text(run_dir / "val_last.json", text)

@@ -59,6 +59,15 @@ def check_workers(workers: int | None) -> int | None:
     return workers
 
 
+def check_count(flag: str, value: int | None, minimum: int = 1) -> int | None:
+    """`value` when it is None or an integer >= `minimum`, else a ValueError naming `flag`
+    (``--limit -1`` would otherwise drop the last scenario, Python slicing)."""
+    if value is not None and (isinstance(value, bool) or not isinstance(value, int)
+                              or value < minimum):
+        raise ValueError(f"{flag} {value!r}: must be an integer >= {minimum}")
+    return value
+
+
 def _check_precision(precision: str) -> None:
     if precision not in PRECISIONS:
         raise ValueError(f"unknown precision {precision!r}; use one of {', '.join(PRECISIONS)}")
@@ -108,6 +117,10 @@ class TrainRequest:
         _check_precision(self.precision)
         check_device(self.device)
         check_workers(self.workers)
+        for flag, value in (("--threads", self.threads), ("--limit-train", self.limit_train),
+                            ("--limit-val", self.limit_val), ("--epochs", self.epochs),
+                            ("--batch-size", self.batch_size)):
+            check_count(flag, value)
 
 
 @dataclass(frozen=True)
@@ -147,6 +160,9 @@ class EvalRequest:
         _check_precision(self.precision)
         check_device(self.device)
         check_workers(self.workers)
+        for flag, value in (("--threads", self.threads), ("--limit", self.limit),
+                            ("--batch-size", self.batch_size)):
+            check_count(flag, value)
         if self.run is None and not (self.predictor and self.dataset and self.root):
             raise ValueError("eval needs --run RUN_DIR, or --predictor, --dataset and --root")
 

@@ -32,6 +32,12 @@ Run folder::
     RUN_DIR/val_last.json   per-scenario focal metrics of the last validation (and val_best.json)
     RUN_DIR/metrics.json    best epoch, best and final val metrics, per-epoch history
     RUN_DIR/DONE            written last (contains the run id): the run is finished
+    RUN_DIR/.lock           advisory lock of the process training the run (`trajbench.locks`)
+
+The JSON files are strict JSON (`trajbench.evaluation.results.dumps_strict`): a non-finite value
+is written as null and listed under the document's ``non_finite_values`` key
+(`restore_non_finite` puts it back); ``metrics.json`` lists the epochs whose validation metric was
+not finite (never best) under ``non_finite_epochs``.
 
 Checkpoint format (`CHECKPOINT_FORMAT`; ``torch.save`` of a dict of tensors and plain types, so
 ``torch.load(path, weights_only=True)`` reads it)::
@@ -60,6 +66,7 @@ from typing import Any, cast
 
 import torch
 
+from trajbench.evaluation.results import restore_non_finite
 from trajbench.forecast import Predictor
 from trajbench.io import atomic_write_text, durable_replace, stable_digest, temp_path
 from trajbench.registry import PREDICTORS
@@ -475,13 +482,17 @@ class RunInfo:
 
 
 def load_model(run_dir: str | Path, checkpoint: str | Path = "best",
-               device: str | torch.device = "cpu") -> tuple[Predictor, RunInfo]:
+               device: str | torch.device = "cpu",
+               overrides: dict[str, Any] | None = None) -> tuple[Predictor, RunInfo]:
     """The trained predictor of ``RUN_DIR`` (eval mode) and its `RunInfo`.
 
     `checkpoint`: ``"best"``, ``"last"`` or a checkpoint path. A folder written by an older
     trajbench loads when its spec has the fields of this version's `RunSpec`; otherwise it is
     refused with a message naming the folder. A checkpoint that is unreadable, not a trajbench
-    checkpoint or another run's raises `CheckpointError` naming the file.
+    checkpoint or another run's raises `CheckpointError` naming the file. `overrides`
+    (``eval --run R --set K=V``) change the run's predictor config before the weights are
+    loaded: names and types are checked, and one that changes the trained parameters (their
+    names or shapes) is refused in one line (ValueError); `RunInfo.spec` stays the run's.
     """
     run_dir = Path(run_dir)
     config = read_config(run_dir)
@@ -495,16 +506,25 @@ def load_model(run_dir: str | Path, checkpoint: str | Path = "best",
                          f"({exc}); re-train the run") from None
     path = checkpoint_path(run_dir, checkpoint)
     state = load_checkpoint(path, run_id)  # another run's checkpoint is refused
-    model = build_predictor(spec.predictor, spec.predictor_config)
+    config = dict(spec.predictor_config)
+    if overrides:
+        config.update(PREDICTORS.get(spec.predictor).check(dict(overrides)))
+    model = build_predictor(spec.predictor, config)
     try:
         model.load_state_dict(state["model"])
     except (RuntimeError, TypeError, AttributeError) as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        if overrides:
+            keys = ", ".join(f"--set {k}" for k in overrides)
+            raise ValueError(f"{keys}: changes the trained parameters of {run_dir} ({first}); "
+                             "eval --run applies only settings that keep the run's weights"
+                             ) from None
         raise CheckpointError(path, f"its weights do not fit predictor {spec.predictor!r} of "
                                     f"the run ({first})") from None
     model.to(device).eval()
     metrics_path = run_dir / "metrics.json"
-    metrics = json.loads(metrics_path.read_text()) if metrics_path.is_file() else None
+    metrics = (restore_non_finite(json.loads(metrics_path.read_text()))
+               if metrics_path.is_file() else None)
     return model, RunInfo(run_id, run_dir, spec, path, int(state["epoch"]), state.get("best"),
                           metrics)
 

@@ -16,6 +16,16 @@ frame); ensembles of stores from `trajbench.evaluation.ensemble_stores`.
     same vector on every row). With a budget ``k`` smaller than the store's K the ``k`` most
     probable worlds are kept (stable ties), probabilities not renormalised.
 
+  **Probabilities are checked** per scored forecast (a track row; av2_multi: a scenario's world
+  probabilities) before scoring, and the first offender is a one-line ``ValueError`` naming its
+  scenario and track and the number of forecasts affected: they must be finite and >= 0; av2 /
+  av2_multi use them as given, so they must also be <= 1 and sum to 1 within
+  `PROB_SUM_TOLERANCE` (1e-3, absolute); av1 renormalises the top-k by definition, so there
+  (and with ``renormalize``) they need only a positive sum (all zero is refused).
+  ``renormalize`` (``--renormalize``) divides each av2 / av2_multi forecast's probabilities by
+  their sum before scoring (av2's ``normalize=True``); under av1 it changes nothing. The result
+  records it (``"renormalized"``).
+
   Means are exact (`MetricAccumulator`); every metric name carries the budget suffix
   (``min_fde_k6``). The single-agent protocols score the focal track by default
   (``agents="scored"`` / ``"all"`` score more tracks, with a per-category breakdown).
@@ -75,6 +85,9 @@ WORLD_CHUNK = 1024
 SHOWN_IDS = 3
 #: rows per chunk of the non-finite check (bounds the [rows, K, T, 2] copy)
 FINITE_CHUNK_ROWS = 1 << 14
+#: largest ``|sum - 1|`` of a forecast's probabilities that av2 / av2_multi accept as given
+#: (absolute): float32 softmax rounding passes, a real error (a sum of 0.5, or 6) does not
+PROB_SUM_TOLERANCE = 1e-3
 
 
 def _budgets(k: int | Sequence[int]) -> list[int]:
@@ -161,6 +174,62 @@ def _non_finite(store: PredictionStore, idx: np.ndarray,
     }
 
 
+def _fmt(values: np.ndarray) -> str:
+    return "[" + ", ".join(f"{v:.6g}" for v in values.tolist()) + "]"
+
+
+def check_probabilities(store: PredictionStore, idx: np.ndarray, protocol: str,
+                        renormalize: bool = False) -> None:
+    """Refuse (one-line ``ValueError``) the store rows `idx` whose probabilities `protocol`
+    cannot score: not finite, negative, all zero; for av2 / av2_multi without `renormalize`
+    also a value above 1 or a sum off 1 by more than `PROB_SUM_TOLERANCE`. Names the first
+    offender (scenario, track) and counts them; av2_multi passes the focal rows (the worlds)."""
+    if not len(idx):
+        return
+    p = store.probs[idx]
+    finite = np.isfinite(p).all(1)
+    safe = np.where(np.isfinite(p), p, 0.0)
+    total = safe.sum(1)
+    negative = finite & (safe < 0).any(1)
+    zero = finite & ~negative & (total <= 0)
+    as_given = protocol != "av1" and not renormalize
+    off = (finite & ~negative & ~zero & as_given
+           & ((np.abs(total - 1.0) > PROB_SUM_TOLERANCE) | (safe > 1).any(1)))
+    bad = ~finite | negative | zero | off
+    if not bad.any():
+        return
+    i = int(np.flatnonzero(bad)[0])
+    r = int(idx[i])
+    multi = protocol == "av2_multi"
+    what = "world probabilities (the focal track's)" if multi else "probabilities"
+    unit = "scenario(s)" if multi else "forecast(s)"
+    fix = ("--renormalize divides each forecast's probabilities by their sum" if as_given
+           else "give every forecast a positive probability")
+    if not finite[i]:
+        reason = f"are not finite {_fmt(p[i])}"
+        fix = "fix the predictions"
+    elif negative[i]:
+        reason = f"are negative {_fmt(p[i])}"
+        fix = "fix the predictions"
+    elif zero[i]:
+        why = ("av1 renormalises the top-k probabilities, which needs a positive sum"
+               if protocol == "av1" else
+               "--renormalize divides them by their sum, which needs a positive sum"
+               if renormalize else
+               f"{protocol} uses them as given: they must sum to 1 within "
+               f"{PROB_SUM_TOLERANCE:g}")
+        reason = f"are all zero ({why})"
+        fix = "give every forecast a positive probability"
+    elif abs(total[i] - 1.0) > PROB_SUM_TOLERANCE:
+        reason = (f"sum to {total[i]:.6g} ({protocol} uses them as given: they must sum to 1 "
+                  f"within {PROB_SUM_TOLERANCE:g})")
+    else:
+        reason = f"exceed 1 {_fmt(p[i])} ({protocol} uses them as given)"
+    raise ValueError(f"scenario {store.scenario_ids[r]}, track {store.track_ids[r]}: the {what} "
+                     f"{reason}; {int(bad.sum())} of {len(idx)} scored {unit} have invalid "
+                     f"probabilities; {fix}")
+
+
 def score_store(
     store: PredictionStore,
     gt: GroundTruth,
@@ -172,6 +241,7 @@ def score_store(
     allow_missing: bool = False,
     miss_threshold: float = MISS_THRESHOLD,
     difficulty_edges: Sequence[float] = DIFFICULTY_EDGES,
+    renormalize: bool = False,
 ) -> dict[str, Any]:
     """Score `store` against `gt` under `protocol` (module docstring); a JSON-able dict.
 
@@ -184,6 +254,9 @@ def score_store(
             ``"scored"``, ``"all"``); `gt` must hold them.
         allow_missing: score what has predictions instead of raising on a track without one
             (``av2_multi`` then drops the scenarios with a missing scored track).
+        renormalize: divide each forecast's probabilities by their sum (av2 / av2_multi; av1
+            renormalises the top-k anyway). Without it av2 / av2_multi refuse probabilities
+            that do not sum to 1 within `PROB_SUM_TOLERANCE` (`check_probabilities`).
 
     Returns:
         ``{"protocol", "num_scenarios", "num_tracks", "k", "conventions", "metrics" (overall
@@ -193,7 +266,8 @@ def score_store(
         ({"tracks": scored tracks with a non-finite coordinate in some mode, "first": [[scenario,
         track], ...]}), "missing" ({"scenarios", "tracks", "scenarios_dropped",
         "not_in_ground_truth"}), "per_scenario" ({"scenario_ids": [...], metric: [...]} of the
-        focal track, or of the worlds for av2_multi, plus ``cv_fde``), "provenance",
+        focal track, or of the worlds for av2_multi, plus ``cv_fde``), "renormalized" (bool),
+        "provenance",
         "accumulator" (state_dict)}``. Float values may be NaN / inf in memory; write them with
         `trajbench.evaluation.results.dumps_strict` (null, and where, in the file).
         A store scenario that `gt` lacks is listed (``not_in_ground_truth``), not an error: this
@@ -210,28 +284,33 @@ def score_store(
         raise ValueError(f"budget k = {max(ks)} exceeds the store's {store.num_modes} modes")
     if protocol == "av2_multi":
         result = _score_worlds(store, gt, ks, groups, allow_missing, miss_threshold,
-                               difficulty_edges)
+                               difficulty_edges, renormalize)
     else:
         result = _score_single(store, gt, protocol, ks, groups, agents, allow_missing,
-                               miss_threshold, difficulty_edges)
+                               miss_threshold, difficulty_edges, renormalize)
+    result["renormalized"] = bool(renormalize)
     result["provenance"] = store.provenance.to_dict()
     return result
 
 
 def _score_single(store, gt, protocol, ks, groups, agents, allow_missing, miss_threshold,
-                  edges) -> dict[str, Any]:
+                  edges, renormalize) -> dict[str, Any]:
     all_rows = np.flatnonzero(category_mask(gt.categories, agents))
     all_idx = _match(store, gt, all_rows, allow_missing, agents)
     ok = all_idx >= 0
     rows, idx = all_rows[ok], all_idx[ok]
     dropped = np.setdiff1d(gt.scenario_ids[all_rows], gt.scenario_ids[rows])
+    check_probabilities(store, idx, protocol, renormalize)
+    probs = store.probs[idx]
+    if renormalize and protocol != "av1":  # av1 renormalises the top-k itself (exactly)
+        probs = probs / probs.sum(1, keepdims=True)
     acc = MetricAccumulator()
     labels, cv = _labels(gt, rows, groups, edges)
     metrics: dict[str, torch.Tensor] = {}
     if len(rows):
         metrics = displacement_metrics(
             torch.from_numpy(store.trajs[idx]), torch.from_numpy(gt.future[rows]),
-            torch.from_numpy(store.probs[idx]), k=ks, valid=torch.from_numpy(gt.valid[rows]),
+            torch.from_numpy(probs), k=ks, valid=torch.from_numpy(gt.valid[rows]),
             miss_threshold=miss_threshold, renormalize=protocol == "av1")
         acc.update(metrics, groups=labels)
     focal = gt.categories[rows] == TrackCategory.FOCAL
@@ -240,12 +319,22 @@ def _score_single(store, gt, protocol, ks, groups, agents, allow_missing, miss_t
     per_scenario["cv_fde"] = _floats(cv[focal])
     missing = _missing_report(store, gt, all_rows, all_idx, dropped)
     conventions = {"tracks": agents, "renormalize": protocol == "av1",
+                   "probabilities": _prob_convention(protocol, renormalize),
                    "miss_threshold": miss_threshold, "best_mode": "min FDE among the top-k",
                    "non_finite": "a non-finite ADE / FDE of a mode counts as +inf: it never "
                                  "wins, and a track without a finite kept mode has +inf errors "
                                  "(and a miss)"}
     return _result(protocol, ks, acc, len(np.unique(gt.scenario_ids[rows])), len(rows),
                    conventions, missing, per_scenario, _non_finite(store, idx, metrics))
+
+
+def _prob_convention(protocol: str, renormalize: bool) -> str:
+    if protocol == "av1":
+        return ("finite, >= 0, positive sum; the top-k renormalised by the protocol"
+                + (" (--renormalize changes nothing)" if renormalize else ""))
+    if renormalize:
+        return "finite, >= 0, positive sum; divided by their sum before scoring (--renormalize)"
+    return f"finite, in [0, 1], sum 1 within {PROB_SUM_TOLERANCE:g}; used as given"
 
 
 def _result(protocol, ks, acc, num_scenarios, num_tracks, conventions, missing, per_scenario,
@@ -277,7 +366,7 @@ def _top_worlds(probs: torch.Tensor, budget: int) -> torch.Tensor:
 
 def _world_chunk(store: PredictionStore, gt: GroundTruth, rows: np.ndarray, idx: np.ndarray,
                  scen: np.ndarray, slot: np.ndarray, focal_idx: np.ndarray, ks: Sequence[int],
-                 miss_threshold: float) -> dict[str, torch.Tensor]:
+                 miss_threshold: float, renormalize: bool) -> dict[str, torch.Tensor]:
     """World metrics ``{name: [S]}`` of the scenarios ``0..S-1`` of one chunk.
 
     `rows` / `idx`: ground-truth / store rows of the chunk's scored tracks, `scen` / `slot` their
@@ -295,6 +384,8 @@ def _world_chunk(store: PredictionStore, gt: GroundTruth, rows: np.ndarray, idx:
     valid[si, ai] = torch.from_numpy(gt.valid[rows])
     scored[si, ai] = True
     world_p = torch.from_numpy(store.probs[focal_idx])  # the focal row's probabilities
+    if renormalize:
+        world_p = world_p / world_p.sum(1, keepdim=True)
     out: dict[str, torch.Tensor] = {}
     for budget in ks:
         top = _top_worlds(world_p, budget)  # [S, b]
@@ -307,7 +398,8 @@ def _world_chunk(store: PredictionStore, gt: GroundTruth, rows: np.ndarray, idx:
     return out
 
 
-def _score_worlds(store, gt, ks, groups, allow_missing, miss_threshold, edges) -> dict[str, Any]:
+def _score_worlds(store, gt, ks, groups, allow_missing, miss_threshold, edges,
+                  renormalize) -> dict[str, Any]:
     all_rows = np.flatnonzero(category_mask(gt.categories, "scored"))
     all_idx = _match(store, gt, all_rows, allow_missing, "scored")
     bad = np.unique(gt.scenario_ids[all_rows[all_idx < 0]])
@@ -321,12 +413,14 @@ def _score_worlds(store, gt, ks, groups, allow_missing, miss_threshold, edges) -
     if np.any(focal_of < 0):
         raise ValueError(f"scenario {uniq[focal_of < 0][0]} has no focal track in the ground "
                          f"truth (load it with tracks='scored')")
+    check_probabilities(store, idx[focal_of], "av2_multi", renormalize)
     parts: list[dict[str, torch.Tensor]] = []
     for c0 in range(0, s, WORLD_CHUNK):  # rows are grouped by scenario: chunks are row ranges
         c1 = min(s, c0 + WORLD_CHUNK)
         r0, r1 = np.searchsorted(scen, [c0, c1])
         parts.append(_world_chunk(store, gt, rows[r0:r1], idx[r0:r1], scen[r0:r1] - c0,
-                                  slot[r0:r1], idx[focal_of[c0:c1]], ks, miss_threshold))
+                                  slot[r0:r1], idx[focal_of[c0:c1]], ks, miss_threshold,
+                                  renormalize))
     per = {key: torch.cat([p[key] for p in parts]) for key in parts[0]} if parts else {}
     metrics = {key: v for key, v in per.items()
                if not key.startswith(("best_world", "num_scored"))}
@@ -347,6 +441,7 @@ def _score_worlds(store, gt, ks, groups, allow_missing, miss_threshold, edges) -
     missing = _missing_report(store, gt, all_rows, all_idx, bad)
     conventions = {"tracks": "scored", "world_probabilities": "focal row",
                    "renormalize": False, "miss_threshold": miss_threshold,
+                   "probabilities": _prob_convention("av2_multi", renormalize),
                    "best_world": "min mean FDE, used for every metric",
                    "actor_mr": "mean over scenarios; actor_mr_pooled_k*: pooled over actors",
                    "non_finite": "a world with a non-finite scored track counts as +inf: it "
@@ -509,6 +604,11 @@ def score_summary(result: Mapping[str, Any]) -> str:
         lines.append(f"note: {len(cov['no_ground_truth'])} scenario(s) have no readable ground "
                      f"truth and are not scored ({_ids(cov['no_ground_truth'])}; see "
                      f"'ground_truth_failures')")
+    if result.get("renormalized"):
+        lines.append("note: --renormalize: " + (
+            "no effect under av1, which renormalises the top-k probabilities by definition"
+            if result["protocol"] == "av1" else "each forecast's probabilities were divided by "
+            "their sum before scoring (av2 otherwise uses them as given)"))
     broken = result.get("non_finite_predictions", {})
     if broken.get("tracks"):
         hit = {k: v for k, v in result["non_finite_tracks"].items() if v}
@@ -526,5 +626,6 @@ def score_summary(result: Mapping[str, Any]) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["DIFFICULTY_EDGES", "GROUPS", "PROTOCOLS", "Coverage", "CoverageError",
-           "default_protocol", "score_split", "score_store", "score_summary", "split_scenarios"]
+__all__ = ["DIFFICULTY_EDGES", "GROUPS", "PROB_SUM_TOLERANCE", "PROTOCOLS", "Coverage",
+           "CoverageError", "check_probabilities", "default_protocol", "score_split",
+           "score_store", "score_summary", "split_scenarios"]

@@ -10,6 +10,14 @@
 * ``--plan`` (the CLI's ``--launcher plan``) runs nothing: it prints each pending request as a
   ``trajbench`` command line for any other scheduler.
 
+One process at a time runs a job: `run_job` holds the job's run folder (``RUN_DIR/.lock``,
+`trajbench.locks.hold`) for the whole job and checks what is pending only once it holds it, so
+two ``reproduce --workdir W`` running at the same time never train (or evaluate) a job twice.
+`LocalLauncher` first runs every job that no other process holds, then comes back to the held
+ones and waits for their holders (a line names each; no time limit unless ``wait_timeout``),
+by which time they are usually done and skipped; a holder that dies releases its lock, and the
+job is taken over (training resumes from its ``last.pt``). A submitit job waits the same way.
+
 A job that raises never stops the table: its traceback is appended to ``RUN_DIR/error.log``
 and returned in the `JobOutcome`, whose error ends up in the table's status column (and in full
 in the JSON).
@@ -26,6 +34,7 @@ from typing import Any, Protocol
 
 from trajbench.engine.requests import EvalRequest, TrainRequest
 from trajbench.experiments.jobs import Job
+from trajbench.locks import LockedError, hold
 
 
 @dataclass(frozen=True)
@@ -62,9 +71,24 @@ def run_request(request: TrainRequest | EvalRequest) -> None:
         evaluate(request)
 
 
-def run_job(job: Job) -> JobOutcome:
-    """Train (if needed) and evaluate one job in this process; a failure is caught, its
-    traceback kept in ``job.error_log`` and in the outcome."""
+def run_job(job: Job, wait: bool = True, timeout: float | None = None) -> JobOutcome:
+    """Train (if needed) and evaluate one job in this process, holding its run folder (module
+    docstring); a failure is caught, its traceback kept in ``job.error_log`` and in the outcome.
+
+    When another process holds the job: with `wait`, wait for it (at most `timeout` seconds,
+    else a failed outcome saying so), then run what is still pending (usually nothing);
+    without, raise `LockedError`."""
+    try:
+        with hold(job.run_dir, f"job {job.id}", wait=wait, timeout=timeout):
+            return _run_pending(job)  # catches every failure of the job itself
+    except LockedError as exc:  # raised by hold only
+        if not wait:
+            raise
+        _append_error(job.error_log, job.training or job.evaluation, str(exc))
+        return JobOutcome("failed", str(exc), str(exc))
+
+
+def _run_pending(job: Job) -> JobOutcome:
     for request in job.pending():
         try:
             run_request(request)
@@ -90,15 +114,31 @@ class Launcher(Protocol):
 
 
 class LocalLauncher:
-    """Every pending job in this process, one after another."""
+    """Every pending job in this process, one after another; the jobs another process holds
+    last, waiting for it (at most `wait_timeout` seconds each; None: no limit)."""
+
+    def __init__(self, wait_timeout: float | None = None) -> None:
+        self.wait_timeout = wait_timeout
 
     def launch(self, jobs: Sequence[Job]) -> dict[Path, JobOutcome]:
         outcomes: dict[Path, JobOutcome] = {}
+        held: list[Job] = []
         for i, job in enumerate(jobs, 1):
             print(f"[{i}/{len(jobs)}] {job.predictor} seed {job.seed} -> {job.run_dir}",
                   flush=True)
-            outcomes[job.run_dir] = run_job(job) if job.pending() else JobOutcome("done")
-        return outcomes
+            if not job.pending():
+                outcomes[job.run_dir] = JobOutcome("done")
+                continue
+            try:
+                outcomes[job.run_dir] = run_job(job, wait=False)
+            except LockedError as exc:
+                print(f"  {exc}; coming back to it after the other jobs", flush=True)
+                held.append(job)
+        for job in held:
+            print(f"{job.predictor} seed {job.seed} -> {job.run_dir} (held by another process)",
+                  flush=True)
+            outcomes[job.run_dir] = run_job(job, wait=True, timeout=self.wait_timeout)
+        return {job.run_dir: outcomes[job.run_dir] for job in jobs if job.run_dir in outcomes}
 
 
 #: ``--launcher-option`` names that are SLURM's own (given to submitit with a ``slurm_`` prefix)

@@ -35,7 +35,8 @@ def check_prob(prob: Tensor, n: int, m: int, renormalize: bool) -> None:
     if bool((prob < 0).any()):
         raise ValueError("prob contains negative values")
     if not renormalize and bool((prob > 1).any()):
-        raise ValueError("prob contains values above 1 (pass renormalize=True to normalise)")
+        raise ValueError("prob contains values above 1 (probabilities used as given "
+                         "must lie in [0, 1]; renormalise them first)")
 
 
 def select_modes(

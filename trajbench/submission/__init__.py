@@ -10,6 +10,9 @@
   - ``"av1"``: the AV1 EvalAI h5 of ``generate_forecasting_h5`` (`submission.av1`), focal
     track, probabilities untouched unless ``prob_edit=True`` (DGFNet's test-time edit).
 
+  With ``renormalize`` every submitted probability vector is divided by its sum first (it must
+  be finite, >= 0 and have a positive sum); without it it must sum to 1 (`plan_submission`).
+
 * `expected_tracks(adapter, root, split)`: the split's scenarios and scored tracks, to check a
   store against (missing scenarios / tracks).
 * `submission_to_store(path, dataset, split, root)`: a submission file as a `PredictionStore`,
@@ -22,6 +25,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+
+import numpy as np
 
 from trajbench.evaluation.store import PredictionStore
 from trajbench.submission.av1 import dgfnet_prob_edit, read_av1, write_av1
@@ -77,6 +82,7 @@ def write_submission(
     num_modes: int = NUM_MODES,
     max_shown: int = MAX_SHOWN,
     source: str = "prediction store",
+    renormalize: bool = False,
 ) -> SubmissionReport:
     """Validate `store` and write its submission to `out` (see the module docstring).
 
@@ -85,6 +91,7 @@ def write_submission(
             scenarios and categories define what is submitted.
         tie_break: av2 only, break tied world probabilities (`submission.av2`).
         prob_edit: av1 only, apply `dgfnet_prob_edit` to every focal probability vector.
+        renormalize: divide every submitted probability vector by its sum (before `prob_edit`).
     """
     if tie_break and fmt != "av2":
         raise ValueError("tie_break applies to av2 submissions only")
@@ -94,14 +101,31 @@ def write_submission(
         raise ValueError(f"{out}: an {fmt} submission must be named "
                          f"{'*.h5' if fmt == 'av1' else '*.parquet'} (the readers go by suffix)")
     plan = plan_submission(store, fmt, multi_world, expected, num_modes=num_modes,
-                           source=source, max_shown=max_shown)
+                           source=source, max_shown=max_shown, renormalize=renormalize)
+    renorm_notes: list[str] = []
+    if renormalize:
+        store, changed = _renormalized(store, plan.prob_rows)
+        renorm_notes.append(f"--renormalize: probabilities divided by their sum ({changed} "
+                            f"vector(s) did not sum to 1)")
     if fmt == "av2":
         notes = write_av2(store, plan, out, tie_break)
     else:
         notes = write_av1(store, plan, out, prob_edit)
     scenarios = len(set(store.scenario_ids[plan.rows].tolist()))
     return SubmissionReport(Path(out), fmt, multi_world, scenarios, len(plan.rows),
-                            store.num_modes, notes)
+                            store.num_modes, renorm_notes + notes)
+
+
+def _renormalized(store: PredictionStore, rows: np.ndarray) -> tuple[PredictionStore, int]:
+    """`store` with the probabilities of `rows` divided by their sum, and how many of those
+    rows did not sum to 1 (`np.isclose`)."""
+    rows = np.unique(rows)
+    probs = store.probs.copy()
+    sums = probs[rows].sum(1, keepdims=True)
+    probs[rows] = probs[rows] / sums
+    changed = int((~np.isclose(sums[:, 0], 1.0)).sum())
+    return PredictionStore(store.scenario_ids, store.track_ids, store.categories, store.trajs,
+                           probs, store.provenance), changed
 
 
 __all__ = [

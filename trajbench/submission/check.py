@@ -14,8 +14,9 @@ The tracks come from the dataset when `expected` is given (`expected_tracks`: mi
 scenarios, missing scored tracks, a store focal that is not the dataset's), else from the store's
 categories. Every submitted row must have ``num_modes`` (6) modes of ``horizon`` steps (AV2 60,
 AV1 30) with finite coordinates; the probabilities must be finite, >= 0 and sum to 1 within
-av2's own test, ``np.isclose(1, sum)`` (``|sum - 1| <= 1e-8 + 1e-5 * sum``). AV1 scenario ids
-must be integers (the h5 stores them as numbers).
+av2's own test, ``np.isclose(1, sum)`` (``|sum - 1| <= 1e-8 + 1e-5 * sum``), or, with
+``renormalize`` (the writer then divides them by their sum), have a positive sum. AV1 scenario
+ids must be integers (the h5 stores them as numbers).
 """
 
 from __future__ import annotations
@@ -129,7 +130,7 @@ def _check_rows(store: PredictionStore, fmt: str, rows: np.ndarray, num_modes: i
 
 
 def _check_probs(store: PredictionStore, prob_rows: np.ndarray, multi_world: bool,
-                 problems: list[Problem]) -> None:
+                 problems: list[Problem], renormalize: bool = False) -> None:
     what = "world probabilities (the focal track's)" if multi_world else "probabilities"
     for r in np.unique(prob_rows).tolist():
         p = store.probs[r]
@@ -138,8 +139,12 @@ def _check_probs(store: PredictionStore, prob_rows: np.ndarray, multi_world: boo
             problems.append(Problem(sid, tid, f"non-finite {what}"))
         elif np.any(p < 0):
             problems.append(Problem(sid, tid, f"negative {what} {p.min():.6g}"))
-        elif not np.isclose(1.0, p.sum()):
-            problems.append(Problem(sid, tid, f"{what} sum to {p.sum():.6g}, not 1"))
+        elif renormalize and not p.sum() > 0:
+            problems.append(Problem(sid, tid, f"{what} are all zero (--renormalize needs a "
+                                              f"positive sum)"))
+        elif not renormalize and not np.isclose(1.0, p.sum()):
+            problems.append(Problem(sid, tid, f"{what} sum to {p.sum():.6g}, not 1 "
+                                              f"(--renormalize divides them by their sum)"))
 
 
 def plan_submission(
@@ -151,8 +156,11 @@ def plan_submission(
     horizon: int | None = None,
     source: str = "prediction store",
     max_shown: int = MAX_SHOWN,
+    renormalize: bool = False,
 ) -> SubmissionPlan:
-    """The rows of `store` to submit; `SubmissionError` listing every problem (module docs)."""
+    """The rows of `store` to submit; `SubmissionError` listing every problem (module docs).
+
+    `renormalize`: accept probabilities of any positive sum (the writer normalises them)."""
     if fmt not in FORMATS:
         raise ValueError(f"format must be one of {FORMATS}, got {fmt!r}")
     if multi_world and fmt != "av2":
@@ -163,7 +171,7 @@ def plan_submission(
     if not len(rows) and not problems:
         problems.append(Problem("*", "*", "nothing to submit (no FOCAL rows)"))
     _check_rows(store, fmt, rows, num_modes, horizon or HORIZON[fmt], problems)
-    _check_probs(store, prob_rows, multi_world, problems)
+    _check_probs(store, prob_rows, multi_world, problems, renormalize)
     raise_if_any(source, problems, max_shown)
     notes = []
     if multi_world:

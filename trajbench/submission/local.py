@@ -73,13 +73,15 @@ def score_submission(
     progress: bool = True,
     *,
     partial: bool | None = None,
+    renormalize: bool = False,
 ) -> dict[str, Any]:
     """`trajbench.evaluation.scoring.score_split` of the submission at `path`, plus
     ``submission`` info (path, format, scenarios, tracks, missing / extra scenarios).
 
     Raises `CoverageError` when the file and the split differ (missing or extra scenarios,
     scored tracks without a prediction) unless `allow_partial`, `SubmissionError` for a track
-    that is not scored in the split. `partial` is the deprecated name of `allow_partial`.
+    that is not scored in the split. `partial` is the deprecated name of `allow_partial`;
+    `renormalize` goes to `trajbench.evaluation.scoring.score_store`.
     """
     if partial is not None:
         warnings.warn("score_submission(partial=...) is deprecated; use allow_partial=",
@@ -94,7 +96,7 @@ def score_submission(
         store = _relabel(path, store, adapter, root, split, dataset, known, progress)
     protocol = protocol or default_protocol(path, store.scenario_ids)
     result = score_split(store, adapter, root, split, protocol, allow_partial=allow_partial,
-                         source=str(path), progress=progress)
+                         source=str(path), progress=progress, renormalize=renormalize)
     cov = result["coverage"]
     result["submission"] = {"path": str(path), "format": submission_format(path),
                             "scenarios": cov["store_scenarios"], "tracks": len(store),
