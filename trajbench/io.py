@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -77,8 +78,19 @@ def remove_stale_temp_files(folder: Path) -> None:
             tmp.unlink(missing_ok=True)
 
 
+def replace_from_temp(path: Path, write: Callable[[Path], object]) -> None:
+    """Write `path` atomically: ``write(tmp)`` fills `temp_path`, then `durable_replace`. A
+    failed write (disk full, an exception of `write`) removes the temp file before raising, so
+    nothing half-written stays behind."""
+    path = Path(path)
+    tmp = temp_path(path)
+    try:
+        write(tmp)
+        durable_replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
 def atomic_write_text(path: Path, text: str) -> None:
     """Write `text` to `path` atomically (module docstring)."""
-    tmp = temp_path(Path(path))
-    tmp.write_text(text)
-    durable_replace(tmp, Path(path))
+    replace_from_temp(Path(path), lambda tmp: tmp.write_text(text))

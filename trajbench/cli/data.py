@@ -63,9 +63,11 @@ def cmd_preprocess(args: argparse.Namespace) -> int:
     if args.layout or overrides:
         layout = args.layout or adapter.data_format(Path(args.root), args.split)
         config = FeatureConfig.for_dataset(layout, **overrides)
+    limits = {k: v for k, v in (("max_agents", args.max_agents), ("max_lanes", args.max_lanes))
+              if v is not None}
     report = preprocess(adapter, args.root, args.split, args.out, config=config,
                         workers=args.workers, shard_size=args.shard_size, limit=args.limit,
-                        progress=not args.no_progress, dataset_name=args.dataset)
+                        progress=not args.no_progress, dataset_name=args.dataset, **limits)
     print(report.summary())
     where = f"split {args.split!r} under {args.root}"
     if report.total == 0:
@@ -261,6 +263,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--shard-size", type=int, default=128)
     p.add_argument("--limit", type=int, default=None, help="only the first N scenarios")
+    p.add_argument("--max-agents", type=int, default=None,
+                   help="skip (and report) a scene with more agents (default 2000)")
+    p.add_argument("--max-lanes", type=int, default=None,
+                   help="skip (and report) a scene with more lane segments (default 4000)")
     p.add_argument("--map-dir", default=None,
                    help="deprecated alias of --option map_dir=DIR (AV1 map_files folder)")
     p.add_argument("--layout", choices=("av1", "av2"), default=None,

@@ -101,12 +101,28 @@ def cmd_score(args: argparse.Namespace) -> int:
     path = store_path(args.predictions)
     store = PredictionStore.read(path)
     adapter = build_adapter(args.dataset, adapter_options(args))
+    check_store_dataset(store.provenance.dataset, args.dataset,
+                        adapter.data_format(Path(args.root), args.split or
+                                            store.provenance.split), path)
     result = score_split(store, adapter, Path(args.root), args.split, args.protocol,
                          allow_partial=args.allow_partial, source=str(path),
                          progress=not args.no_progress, renormalize=args.renormalize)
     _write_json(args.json, result)
     print(score_summary(result))
     return 0
+
+
+def check_store_dataset(stored: str, given: str, data_format: str, path: Path) -> None:
+    """Refuse to score a store predicted on dataset `stored` against `--dataset given`, in one
+    line; ``synthetic`` and the real format it writes (``av1`` / ``av2``, `data_format`) are
+    the same data."""
+    if stored == given:
+        return
+    pair = {stored, given}
+    if "synthetic" in pair and (pair - {"synthetic"}) == {data_format}:
+        return
+    raise ValueError(f"{path}: predicted on dataset {stored!r}, scored with --dataset {given!r}; "
+                     f"use --dataset {stored} (the ground truth must be the data it predicted)")
 
 
 def _score_submission(args: argparse.Namespace) -> int:

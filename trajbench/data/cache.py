@@ -77,7 +77,7 @@ import zstandard
 
 import trajbench
 from trajbench.features.config import FeatureConfig
-from trajbench.io import durable_replace, stable_digest, temp_path
+from trajbench.io import replace_from_temp, stable_digest
 
 FORMAT = "trajbench-cache/2"
 #: zstd compression level of the scene frames and the metadata
@@ -111,11 +111,13 @@ def cache_version(adapter_fingerprint: str, config: FeatureConfig) -> str:
     return stable_digest([adapter_fingerprint, config.digest(), code_version()], 12)
 
 
-def inputs_digest(files: list[str], shard_size: int) -> str:
-    """Hash of the input file list and the sharding (a ``--limit`` run gets its own cache).
-    The files' contents are keyed per shard instead (`file_stamp`), so that a changed file
-    rebuilds its shard only."""
-    return stable_digest([files, shard_size], 8)
+def inputs_digest(files: list[str], shard_size: int, limits: list[int] | None = None) -> str:
+    """Hash of the input file list and the sharding (a ``--limit`` run gets its own cache) and
+    of non-default scene-size `limits` (None: the defaults, the digest of before limits). The
+    files' contents are keyed per shard instead (`file_stamp`), so that a changed file rebuilds
+    its shard only."""
+    return stable_digest([files, shard_size] if limits is None else [files, shard_size, limits],
+                         8)
 
 
 def file_stamp(paths: list[Path]) -> str:
@@ -167,9 +169,7 @@ def write_shard(
     if stamps is not None:
         metadata["stamps"] = json.dumps(stamps)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = temp_path(path)
-    save_safetensors(tensors, tmp, metadata)
-    durable_replace(tmp, path)
+    replace_from_temp(path, lambda tmp: save_safetensors(tensors, tmp, metadata))
 
 
 _DTYPES = {"F64": np.float64, "F32": np.float32, "F16": np.float16, "I64": np.int64,

@@ -136,8 +136,26 @@ class PreprocessReport:
         return "\n".join(lines)
 
 
+#: most agents / lane segments one scene may have (a scene beyond is skipped with its reason:
+#: the RPE of a batch is [B, 5, A + L, A + L], so one 20,000-track scene would take tens of GB;
+#: real AV1 / AV2 scenes stay far below)
+MAX_AGENTS = 2000
+MAX_LANES = 4000
+
+
+def size_limit_reason(n_agents: int, n_lanes: int, max_agents: int, max_lanes: int) -> str | None:
+    """Why a scene of `n_agents` agents and `n_lanes` lane segments is too large (None: fits)."""
+    over = [f"{n} {what} (limit {limit}: preprocess --max-{what})"
+            for n, what, limit in ((n_agents, "agents", max_agents),
+                                   (n_lanes, "lanes", max_lanes)) if n > limit]
+    if not over:
+        return None
+    return "scene too large: " + " and ".join(over)
+
+
 def _process_shard(
-    adapter: DatasetAdapter, files: list[str], split: str, config: FeatureConfig, out: str
+    adapter: DatasetAdapter, files: list[str], split: str, config: FeatureConfig, out: str,
+    max_agents: int = MAX_AGENTS, max_lanes: int = MAX_LANES,
 ) -> tuple[int, list[dict[str, str]]]:
     """Worker: featurise `files` and write the shard at `out`; return (ok count, failures)."""
     scenes: list[tuple[dict[str, Any], dict]] = []
@@ -147,6 +165,10 @@ def _process_shard(
     for file in files:
         try:
             feats = build_primitives(adapter.load(Path(file), split), config)
+            too_large = size_limit_reason(len(feats.arrays["agents/ctrs"]),
+                                          len(feats.arrays["lanes/ctrs"]), max_agents, max_lanes)
+            if too_large:
+                raise SceneError(file, too_large)
         except SceneError as exc:
             failures.append({"source": exc.source, "reason": exc.reason})
             continue
@@ -171,6 +193,8 @@ def preprocess(
     limit: int | None = None,
     progress: bool = True,
     dataset_name: str | None = None,
+    max_agents: int = MAX_AGENTS,
+    max_lanes: int = MAX_LANES,
 ) -> PreprocessReport:
     """Featurise every scenario of `split` under `root` into a cache below `out`.
 
@@ -182,9 +206,12 @@ def preprocess(
         workers: worker processes (1 runs in this process).
         shard_size: scenario files per shard.
         limit: only the first `limit` files (smoke runs).
+        max_agents, max_lanes: a scene with more agents / lane segments is skipped with its
+            reason (`MAX_AGENTS`, `MAX_LANES`; other limits get a cache of their own).
     """
     t0 = time.perf_counter()
-    for flag, value in (("--shard-size", shard_size), ("--workers", workers), ("--limit", limit)):
+    for flag, value in (("--shard-size", shard_size), ("--workers", workers), ("--limit", limit),
+                        ("--max-agents", max_agents), ("--max-lanes", max_lanes)):
         if value is not None and (isinstance(value, bool) or not isinstance(value, int)
                                   or value < 1):
             raise ValueError(f"{flag} {value!r}: must be an integer >= 1")
@@ -194,7 +221,9 @@ def preprocess(
     if limit is not None:
         files = files[:limit]
     version = cache_version(adapter.fingerprint(), config)
-    cache_dir = Path(out) / f"{name}-{split}-{version}-{inputs_digest(files, shard_size)}"
+    limits = None if (max_agents, max_lanes) == (MAX_AGENTS, MAX_LANES) else [max_agents,
+                                                                              max_lanes]
+    cache_dir = Path(out) / f"{name}-{split}-{version}-{inputs_digest(files, shard_size, limits)}"
     # one writer per cache folder: a second process (another eval, a torchrun rank's twin)
     # waits here, then finds the shards written and resumes them
     with hold_cache(cache_dir):
@@ -231,7 +260,7 @@ def preprocess(
         if workers <= 1 or len(todo) <= 1:
             for i in todo:
                 _, fails = _process_shard(adapter, chunks[i], split, config,
-                                          str(shard_path(cache_dir, i)))
+                                          str(shard_path(cache_dir, i)), max_agents, max_lanes)
                 bar.update(len(chunks[i]))
                 bar.set_postfix(failed=len(fails))
         else:
@@ -243,7 +272,8 @@ def preprocess(
                                        initializer=die_with_parent, initargs=(os.getpid(),))
             try:
                 futures = {pool.submit(_process_shard, adapter, chunks[i], split, config,
-                                       str(shard_path(cache_dir, i))): i for i in todo}
+                                       str(shard_path(cache_dir, i)), max_agents,
+                                       max_lanes): i for i in todo}
                 for fut in as_completed(futures):
                     fut.result()
                     bar.update(len(chunks[futures[fut]]))

@@ -481,8 +481,11 @@ def _run_epoch(ctx: TrainContext, state: TrainState, epoch: int) -> dict[str, An
         # the step's one host sync: the logged values (mean over ranks)
         terms = dict(zip(names, dist.mean_over_ranks(info, values).tolist(), strict=True))
         if not math.isfinite(terms["loss"]):
-            raise FloatingPointError(f"non-finite loss {terms['loss']} at epoch {epoch}, step "
-                                     f"{state.global_step}")
+            raise TrainingDiverged(
+                f"non-finite loss {terms['loss']} at epoch {epoch}, step {state.global_step} "
+                f"(lr {lr:g}): the training diverged; lower --lr-values (or check the data); "
+                + (f"the run resumes from last.pt ({state.epoch} epoch(s) done)" if state.epoch
+                   else "no epoch was finished"))
         for k, v in terms.items():
             sums[k] = sums.get(k, 0.0) + v
         ctx.log.write({"kind": "step", "epoch": epoch, "step": state.global_step, "lr": lr,
@@ -561,6 +564,11 @@ def train_step(ctx: TrainContext, batch: Any) -> tuple[list[str], torch.Tensor]:
     ctx.optimizer.step()
     names = sorted(losses)
     return names, torch.stack([losses[k].detach().double().reshape(()) for k in names])
+
+
+class TrainingDiverged(ValueError, FloatingPointError):
+    """A training step's loss is not finite (NaN or inf); a ValueError, so the CLI prints its
+    message as one line (and a FloatingPointError, what it was before)."""
 
 
 class OutOfDeviceMemory(ValueError):

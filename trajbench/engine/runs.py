@@ -68,7 +68,7 @@ import torch
 
 from trajbench.evaluation.results import restore_non_finite
 from trajbench.forecast import Predictor
-from trajbench.io import atomic_write_text, durable_replace, stable_digest, temp_path
+from trajbench.io import atomic_write_text, replace_from_temp, stable_digest
 from trajbench.registry import PREDICTORS
 
 SPEC_FORMAT = "trajbench-run/1"
@@ -271,16 +271,11 @@ def clear_run_dir(run_dir: Path) -> None:
 
 def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
     """``torch.save`` to a temp file, fsync, rename: a kill leaves the old or the new file."""
-    path = Path(path)
-    tmp = temp_path(path)
-    torch.save(state, tmp)
-    durable_replace(tmp, path)
+    replace_from_temp(Path(path), lambda tmp: torch.save(state, tmp))
 
 
 def copy_durable(src: Path, dst: Path) -> None:
-    tmp = temp_path(Path(dst))
-    shutil.copyfile(src, tmp)
-    durable_replace(tmp, Path(dst))
+    replace_from_temp(Path(dst), lambda tmp: shutil.copyfile(src, tmp))
 
 
 class CheckpointError(ValueError):

@@ -102,8 +102,14 @@ def validate(model: Predictor, loader, info: DistInfo, progress: bool = False,
         probs = focal_probs(forecast, batch)  # [B, K]
         joined = torch.cat([stacked, probs.T, loss.reshape(1, 1).expand(1, stacked.shape[1])])
         values = joined.cpu().numpy()  # [M + K + 1, B], the one copy
-        check_prob(torch.from_numpy(values[len(names):-1].T), probs.shape[0], probs.shape[1],
-                   renormalize=True)
+        focal_p = values[len(names):-1].T  # [B, K]
+        if not np.isfinite(focal_p).all():
+            row = int(np.flatnonzero(~np.isfinite(focal_p).all(axis=1))[0])
+            raise ValueError(f"validation: the mode probabilities of scenario "
+                             f"{host['meta'][row]['scenario_id']} are not finite (NaN or inf): "
+                             "the weights diverged (lower --lr-values) or the predictor is "
+                             "broken")
+        check_prob(torch.from_numpy(focal_p), probs.shape[0], probs.shape[1], renormalize=True)
         for i, meta in enumerate(host["meta"]):
             scenarios[str(meta["scenario_id"])] = {
                 k: float(values[j, i]) for j, k in enumerate(names)}

@@ -106,8 +106,8 @@ def _match(store: PredictionStore, gt: GroundTruth, rows: np.ndarray, allow_miss
         first = rows[np.flatnonzero(missing)[0]]
         raise ValueError(
             f"{int(missing.sum())} track(s) to score ({what}) have no prediction "
-            f"(e.g. scenario {gt.scenario_ids[first]}, track {gt.track_ids[first]}); pass "
-            f"allow_missing=True to score the rest")
+            f"(e.g. scenario {gt.scenario_ids[first]}, track {gt.track_ids[first]}); "
+            f"--allow-partial scores the rest")
     return idx
 
 
