@@ -152,6 +152,12 @@ class DGFNetConfig:
         return None
 
     @staticmethod
+    def layout_sizes(layout: str) -> dict[str, int]:
+        """The size fields that fit data of `layout` (empty if unknown): what an evaluation
+        without a run applies (`trajbench.engine.api.horizon_overrides`)."""
+        return dict(LAYOUT_SIZES.get(layout, {}))
+
+    @staticmethod
     def layout_hint(layout: str) -> str:
         """The ``--set`` overrides that give DGFNet the sizes of `layout` (empty if unknown)."""
         sizes = LAYOUT_SIZES.get(layout)

@@ -96,14 +96,24 @@ def _deterministic(enabled: bool) -> Iterator[None]:
 
 
 def horizon_overrides(predictor: str, overrides: dict[str, Any], layout: str) -> dict[str, Any]:
-    """A training-free predictor with a ``future_steps`` field predicts the data's horizon
-    (AV1 30, AV2 60 steps) unless the overrides set ``future_steps``."""
+    """The overrides an evaluation without a run needs for data of `layout`: a predictor with a
+    ``future_steps`` field predicts the data's horizon (AV1 30, AV2 60 steps) unless the
+    overrides set it; a predictor whose config class offers ``layout_sizes(layout)`` (DGFNet:
+    input widths, observed / future steps, FPN scales) gets those sizes where they differ from
+    its defaults, unless the overrides set any of them (then a mismatch is refused with the
+    values to give)."""
     config = PREDICTORS.get(predictor).config
-    if "future_steps" in overrides or not (
-        is_dataclass(config) and "future_steps" in {f.name for f in fields(config)}
-    ):
-        return dict(overrides)
-    return {**overrides, "future_steps": FeatureConfig.for_dataset(layout).future_steps}
+    out = dict(overrides)
+    if not is_dataclass(config):
+        return out
+    defaults = {f.name: f.default for f in fields(config)}
+    if "future_steps" in defaults and "future_steps" not in out:
+        out["future_steps"] = FeatureConfig.for_dataset(layout).future_steps
+    sizes_of = getattr(config, "layout_sizes", None)
+    sizes = sizes_of(layout) if callable(sizes_of) else {}
+    if sizes and not set(sizes) & set(out):
+        out.update({k: v for k, v in sizes.items() if defaults.get(k) != v})
+    return out
 
 
 def evaluation_id(predictor: str, config: dict[str, Any], feature_config: dict[str, Any],
@@ -174,6 +184,13 @@ def _evaluate(request: EvalRequest, device: torch.device, precision: str) -> Eva
         overrides = horizon_overrides(request.predictor, dict(request.overrides), layout)
         entry = PREDICTORS.get(request.predictor)
         model = entry.build(**overrides)
+        model_layout = getattr(model, "layout", None)
+        if model_layout is not None and model_layout != layout:
+            hint_of = getattr(entry.config, "layout_hint", None)
+            hint = hint_of(layout) if callable(hint_of) else ""
+            raise ValueError(f"predictor {request.predictor!r} with these --set sizes needs the "
+                             f"{model_layout} layout, but {root}/{request.split} holds {layout} "
+                             "data" + (f"; give it these sizes: {hint}" if hint else ""))
         if any(p.requires_grad for p in model.parameters()):
             print(f"note: {request.predictor} is evaluated with untrained (random) weights")
         limit = request.limit

@@ -438,11 +438,14 @@ class PredictionStore(TrackRows):
             raise ValueError(f"non_finite_probs must be 'raise' or 'broken', got "
                              f"{non_finite_probs!r}")
         path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: prediction store not found (give a store file or "
+                                    "the --out folder of an eval)")
         try:
             table = pq.read_table(path)
         except (pa.ArrowException, OSError) as exc:
             if isinstance(exc, FileNotFoundError):
-                raise
+                raise FileNotFoundError(f"{path}: prediction store not found") from None
             raise StoreError(f"{path}: not a readable Parquet file ({exc})") from exc
         raw = (table.schema.metadata or {}).get(METADATA_KEY)
         if raw is None:
