@@ -134,3 +134,17 @@ def test_non_finite_members_are_refused_or_dropped(av2_gt):
     with pytest.raises(ValueError, match=f"scenario {sid}, track {tid}: every store's "
                                          f"prediction is non-finite"):
         ensemble_stores([_nan_row(a, row), bad], drop_non_finite=True)
+
+
+def test_ensemble_shows_progress_over_tracks_and_scenarios(av2_gt, capsys):
+    a, b = noisy_store(av2_gt, seed=1, scale=10.0), noisy_store(av2_gt, seed=2, scale=10.0)
+    quiet = ensemble_stores([a, b], k=K)
+    assert capsys.readouterr().err == ""  # no bar unless asked for
+    shown = ensemble_stores([a, b], k=K, progress=True)
+    err = capsys.readouterr().err
+    assert "ensemble: 100%" in err and f"{len(a)}/{len(a)} [" in err and "tracks" in err, err
+    np.testing.assert_array_equal(shown.trajs, quiet.trajs)  # the bar changes nothing
+    ensemble_stores([a, b], multi_world=True, progress=True)
+    scenarios = len(np.unique(a.scenario_ids))
+    err = capsys.readouterr().err
+    assert f"{scenarios}/{scenarios} [" in err and "scenarios" in err, err

@@ -231,7 +231,7 @@ def test_drop_non_finite(scoring_store, scoring_run, av2_gt, tmp_path, capsys):
     inf = _inf_probs(noisy_store(av2_gt, seed=6), 40, tmp_path / "inf.parquet")
     out = tmp_path / "ens.parquet"
     argv = ["ensemble", "--predictions", str(good), str(bad), str(inf), "--out", str(out),
-            "--drop-non-finite"]
+            "--drop-non-finite", "--no-progress"]
     assert main(argv) == 0
     assert capsys.readouterr() == (
         f"ensemble of 3 stores ({len(scoring_store)} tracks; dropped 2 non-finite candidate "

@@ -167,7 +167,7 @@ def cmd_ensemble(args: argparse.Namespace) -> int:
         raise ValueError("--predictions: an ensemble needs at least two prediction stores")
     merged = ensemble_stores(stores, k=args.k, seed=args.seed, multi_world=args.multi_world,
                              drop_non_finite=args.drop_non_finite,
-                             names=[str(p) for p in paths])
+                             names=[str(p) for p in paths], progress=not args.no_progress)
     out = store_path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     merged.write(out)
@@ -235,6 +235,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("ensemble", help="K-means ensemble of prediction stores into a new store")
     p.add_argument("--predictions", nargs="+", required=True)
     p.add_argument("--out", required=True, help="output .parquet (or folder)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--k", type=int, default=6)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--multi-world", action="store_true",

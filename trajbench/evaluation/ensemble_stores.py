@@ -19,6 +19,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
+from tqdm.auto import tqdm
 
 from trajbench.ensemble import kmeans_ensemble, kmeans_ensemble_worlds
 from trajbench.evaluation.store import (
@@ -87,6 +88,7 @@ def ensemble_stores(
     *,
     drop_non_finite: bool = False,
     names: Sequence[str] | None = None,
+    progress: bool = False,
 ) -> PredictionStore:
     """Probability-weighted K-means ensemble of M stores of one split (reference section 8).
 
@@ -127,8 +129,11 @@ def ensemble_stores(
     trajs = np.zeros((len(ref), k, ref.num_steps, 2))
     probs = np.zeros((len(ref), k))
     run = _ensemble_worlds if multi_world else _ensemble_tracks
+    unit = "scenarios" if multi_world else "tracks"
+    total = len(np.unique(ref.scenario_ids)) if multi_world else len(ref)
+    bar = tqdm(total=total, desc="ensemble", unit=unit, disable=not progress)
     if keep_rows.all():
-        run(aligned, opts, trajs, probs)
+        run(aligned, opts, trajs, probs, bar)
     else:
         patterns, inverse = np.unique(keep_rows, axis=0, return_inverse=True)
         for j, pattern in enumerate(patterns):
@@ -143,8 +148,9 @@ def ensemble_stores(
             sub_opts = {**opts, "num_models": len(members),
                         "reference_model": int(ref_pos[0]) if len(ref_pos) else 0}
             sub_t, sub_p = np.zeros((len(rows), k, ref.num_steps, 2)), np.zeros((len(rows), k))
-            run([aligned[m].take(rows) for m in members.tolist()], sub_opts, sub_t, sub_p)
+            run([aligned[m].take(rows) for m in members.tolist()], sub_opts, sub_t, sub_p, bar)
             trajs[rows], probs[rows] = sub_t, sub_p
+    bar.close()
     params = {"k": k, "features": feats if isinstance(feats, str) else list(feats),
               "init": init, "seed": seed, "multi_world": multi_world,
               "reference_model": reference_model}
@@ -165,21 +171,24 @@ def ensemble_stores(
 
 
 def _ensemble_tracks(aligned: Sequence[PredictionStore], opts: Mapping[str, Any],
-                     trajs: np.ndarray, probs: np.ndarray) -> None:
-    """Per-track ensemble of row-aligned stores into ``trajs [R, k, T, 2]``, ``probs [R, k]``."""
+                     trajs: np.ndarray, probs: np.ndarray, bar: tqdm) -> None:
+    """Per-track ensemble of row-aligned stores into ``trajs [R, k, T, 2]``, ``probs [R, k]``;
+    `bar` advances by the tracks done."""
     n = len(aligned[0])
     for r0 in range(0, n, ENSEMBLE_CHUNK_ROWS):  # bounds the pooled copy
         r1 = min(n, r0 + ENSEMBLE_CHUNK_ROWS)
         trajs[r0:r1], probs[r0:r1] = kmeans_ensemble(
             np.concatenate([s.trajs[r0:r1] for s in aligned], axis=1),
             np.concatenate([s.probs[r0:r1] for s in aligned], axis=1), **opts)
+        bar.update(r1 - r0)
 
 
 def _ensemble_worlds(aligned: Sequence[PredictionStore], opts: Mapping[str, Any],
-                     trajs: np.ndarray, probs: np.ndarray) -> None:
+                     trajs: np.ndarray, probs: np.ndarray, bar: tqdm) -> None:
     """Multi-world ensemble of row-aligned stores into ``trajs [R, k, T, 2]``, ``probs [R, k]``.
 
-    Scenarios are independent, so they are processed in chunks of `WORLD_CHUNK`.
+    Scenarios are independent, so they are processed in chunks of `WORLD_CHUNK` (`bar`
+    advances by the scenarios done).
     """
     ref = aligned[0]
     uniq, scen, slot = scenario_slots(ref.scenario_ids)
@@ -203,6 +212,7 @@ def _ensemble_worlds(aligned: Sequence[PredictionStore], opts: Mapping[str, Any]
         scored[sc, sl] = ref.categories[r0:r1] >= TrackCategory.SCORED
         out, p = kmeans_ensemble_worlds(pooled, world_p, scored, **opts)
         trajs[r0:r1], probs[r0:r1] = out[sc, sl], p[sc]
+        bar.update(c1 - c0)
 
 
 __all__ = ["ensemble_stores"]
