@@ -8,13 +8,10 @@ import math
 from pathlib import Path
 
 import pytest
+from small_configs import SMALL_DGFNET as TINY_DGFNET
 from torch_threads import one_torch_thread
 
 from trajbench.cli import main
-
-TINY_DGFNET = {"d_actor": 16, "d_lane": 16, "d_rpe": 16, "d_embed": 16, "d_decoder_first": 16,
-               "d_decoder_final": 32, "n_interact": 1, "n_scene_layer": 1,
-               "n_edge_update_layers": 1}
 
 
 @pytest.fixture(autouse=True)

@@ -17,7 +17,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import torch
-from conftest import build_small
+from small_configs import build_small
 from virtual_device import DeviceViolation, virtual_device
 
 from trajbench.data.batch import collate_scenes

@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 import pytest
+from small_configs import SMALL_DGFNET
 from torch_threads import one_torch_thread
 
 from trajbench.cli import main
@@ -22,10 +23,6 @@ from trajbench.engine.requests import EvalRequest
 from trajbench.experiments import launchers
 from trajbench.experiments.jobs import Job
 from trajbench.locks import LOCK_NAME, LockedError, hold, hold_cache, holder
-
-SMALL_DGFNET = {"d_actor": 16, "d_lane": 16, "d_rpe": 16, "d_embed": 16, "d_decoder_first": 16,
-                "d_decoder_final": 32, "n_interact": 1, "n_scene_layer": 1,
-                "n_edge_update_layers": 1}
 
 #: holds argv[1] for argv[2] seconds, then writes the files named by argv[3:] (relative to it)
 HOLDER = """\

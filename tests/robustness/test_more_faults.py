@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from small_configs import SMALL_DGFNET as SMALL
 from torch_threads import one_torch_thread
 
 from trajbench.cli import main
@@ -23,9 +24,6 @@ from trajbench.evaluation.store import Provenance
 from trajbench.forecast import Forecast
 from trajbench.io import atomic_write_text, replace_from_temp
 from trajbench.registry import PREDICTORS
-
-SMALL = {"d_actor": 16, "d_lane": 16, "d_rpe": 16, "d_embed": 16, "d_decoder_first": 16,
-         "d_decoder_final": 32, "n_interact": 1, "n_scene_layer": 1, "n_edge_update_layers": 1}
 
 
 @pytest.fixture(scope="module")

@@ -14,16 +14,13 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from small_configs import SMALL_DGFNET
 from torch_threads import one_torch_thread
 
 import trajbench.engine.loop as loop
 import trajbench.engine.validate as validate_mod
 from trajbench.cli import main
 from trajbench.evaluation.results import NON_FINITE_KEY, restore_non_finite
-
-SMALL_DGFNET = {"d_actor": 16, "d_lane": 16, "d_rpe": 16, "d_embed": 16, "d_decoder_first": 16,
-                "d_decoder_final": 32, "n_interact": 1, "n_scene_layer": 1,
-                "n_edge_update_layers": 1}
 
 
 @pytest.fixture(scope="module", autouse=True)
