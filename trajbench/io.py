@@ -9,6 +9,7 @@ digits.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -94,3 +95,49 @@ def replace_from_temp(path: Path, write: Callable[[Path], object]) -> None:
 def atomic_write_text(path: Path, text: str) -> None:
     """Write `text` to `path` atomically (module docstring)."""
     replace_from_temp(Path(path), lambda tmp: tmp.write_text(text))
+
+
+class AtomicParquetWriter:
+    """A Parquet file written row group by row group under `temp_path` and moved over `path` by
+    `close` (`durable_replace`); `abort` removes the temporary file and leaves an older `path`
+    untouched. ``kwargs`` go to ``pyarrow.parquet.ParquetWriter``."""
+
+    def __init__(self, path: Path, schema: Any, **kwargs: Any) -> None:
+        import pyarrow.parquet as pq
+
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._tmp = temp_path(self.path)
+        self._writer: Any = pq.ParquetWriter(self._tmp, schema, **kwargs)
+
+    @property
+    def closed(self) -> bool:
+        return self._writer is None
+
+    def write_table(self, table: Any) -> None:
+        """Append `table` as one row group."""
+        if self._writer is None:
+            raise ValueError(f"{self.path}: the writer is closed")
+        self._writer.write_table(table, row_group_size=max(len(table), 1))
+
+    def close(self, metadata: dict[str, str] | None = None) -> Path:
+        """Add the file's key-value `metadata`, finish the file and move it into place."""
+        if self._writer is None:
+            raise ValueError(f"{self.path}: the writer is closed")
+        try:
+            if metadata:
+                self._writer.add_key_value_metadata(metadata)
+            self._writer.close()
+            self._writer = None
+            durable_replace(self._tmp, self.path)
+        except BaseException:
+            self.abort()
+            raise
+        return self.path
+
+    def abort(self) -> None:
+        if self._writer is not None:
+            with contextlib.suppress(Exception):  # the file is thrown away anyway
+                self._writer.close()
+            self._writer = None
+        self._tmp.unlink(missing_ok=True)

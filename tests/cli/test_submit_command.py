@@ -46,8 +46,9 @@ def test_submit_then_score_submission(av2_root, val, tmp_path, capsys):
         printed = capsys.readouterr().out
         scored = json.loads(result.read_text())
         assert scored["protocol"] == protocol and f'"protocol": "{protocol}"' in printed
-        want = score_store(store, gt, protocol=protocol)["metrics"]
-        assert scored["metrics"] == pytest.approx(want, abs=1e-12)
+        written = PredictionStore.read(tmp_path / "run" / "predictions.parquet")  # float32
+        want = score_store(written, gt, protocol=protocol)["metrics"]
+        assert scored["metrics"] == pytest.approx(want, abs=1e-12)  # what the file holds
 
 
 def test_refusals_name_scenario_and_track(av2_root, val, tmp_path, capsys):

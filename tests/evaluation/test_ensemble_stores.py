@@ -148,3 +148,50 @@ def test_ensemble_shows_progress_over_tracks_and_scenarios(av2_gt, capsys):
     scenarios = len(np.unique(a.scenario_ids))
     err = capsys.readouterr().err
     assert f"{scenarios}/{scenarios} [" in err and "scenarios" in err, err
+
+
+@pytest.mark.parametrize("multi_world", [False, True])
+def test_five_store_files_in_small_chunks_equal_one_chunk(av2_gt, tmp_path, multi_world):
+    """The streamed ensemble (4 of 19 scenarios at a time) is exactly the whole one."""
+    from trajbench.evaluation.ensemble_stores import ensemble_files
+    from trajbench.evaluation.store_files import StoreReader
+
+    stores = [noisy_store(av2_gt, seed=s) for s in range(5)]
+    stores[2].trajs[5, 1, 7] = np.nan  # one broken candidate: dropped in its chunk
+    paths = [st.write(tmp_path / f"m{i}.parquet", "float64") for i, st in enumerate(stores)]
+    whole = ensemble_stores([PredictionStore.read(p) for p in paths], multi_world=multi_world,
+                            drop_non_finite=True)
+    out, prov, rows = ensemble_files([StoreReader(p) for p in paths], tmp_path / "ens.parquet",
+                                     multi_world=multi_world, drop_non_finite=True,
+                                     chunk_scenarios=4, coordinates="float64")
+    streamed = PredictionStore.read(out)
+    assert rows == len(whole) == len(streamed)
+    for name in ("scenario_ids", "track_ids", "categories"):
+        np.testing.assert_array_equal(getattr(streamed, name), getattr(whole, name))
+    assert streamed.trajs.tobytes() == whole.trajs.tobytes()  # exactly, not within a tolerance
+    assert streamed.probs.tobytes() == whole.probs.tobytes()
+    assert prov.extra["dropped_non_finite"] == whole.provenance.extra["dropped_non_finite"]
+    broken_scenario = stores[2].scenario_ids == stores[2].scenario_ids[5]
+    assert prov.extra["dropped_non_finite"]["candidates"] == (
+        int(broken_scenario.sum()) if multi_world else 1)  # a world drops its whole scenario
+    assert streamed.provenance == prov and prov.config_hash == whole.provenance.config_hash
+    one, _, _ = ensemble_files([StoreReader(p) for p in paths], tmp_path / "one.parquet",
+                               multi_world=multi_world, drop_non_finite=True,
+                               chunk_scenarios=10**6, coordinates="float64")
+    assert PredictionStore.read(one).trajs.tobytes() == streamed.trajs.tobytes()
+
+
+def test_streamed_ensemble_refuses_members_of_other_scenarios(av2_gt, tmp_path):
+    from trajbench.evaluation.ensemble_stores import ensemble_files
+    from trajbench.evaluation.store_files import StoreReader
+
+    a, b = noisy_store(av2_gt, seed=1), noisy_store(av2_gt, seed=2)
+    pa_, pb = a.write(tmp_path / "a.parquet"), b.focal().write(tmp_path / "b.parquet")
+    with pytest.raises(ValueError, match=r"other \(scenario, track\) rows"):
+        ensemble_files([StoreReader(pa_), StoreReader(pb)], tmp_path / "e.parquet",
+                       chunk_scenarios=4)
+    pc = b.select(scenario_ids=b.scenarios()[1:]).write(tmp_path / "c.parquet")
+    with pytest.raises(ValueError, match=r"c\.parquet covers other scenarios than .*a\.parquet"):
+        ensemble_files([StoreReader(pa_), StoreReader(pc)], tmp_path / "e.parquet",
+                       names=[str(pa_), str(pc)])
+    assert not (tmp_path / "e.parquet").exists()

@@ -169,7 +169,7 @@ def test_end_to_end_synthetic_constant_velocity(synth_root, synth_gt, tmp_path):
     store = PredictionStore.from_batch(city, forecast.probs, batch["agents", "mask"],
                                        batch["agents", "category"], batch["meta"],
                                        Provenance("synthetic", "val", "constant_velocity"))
-    store = PredictionStore.read(store.write(tmp_path / "cv.parquet"))
+    store = PredictionStore.read(store.write(tmp_path / "cv.parquet", "float64"))  # frames
     assert len(store) == int(batch["agents", "mask"].sum())
     gt, _ = synth_gt
     res = score_store(store, gt, "av1")

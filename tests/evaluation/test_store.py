@@ -77,7 +77,7 @@ def test_provenance_round_trip():
 def test_round_trip_is_bit_exact(tmp_path):
     st = _store()
     st.trajs[1, 2, 3] = [np.nan, np.inf]  # broken predictions survive the trip
-    path = st.write(tmp_path / "sub" / "preds.parquet")
+    path = st.write(tmp_path / "sub" / "preds.parquet", coordinates="float64")
     back = PredictionStore.read(path)
     assert back.provenance == st.provenance
     for name in ("scenario_ids", "track_ids", "categories"):
@@ -86,11 +86,27 @@ def test_round_trip_is_bit_exact(tmp_path):
     assert back.trajs.tobytes() == st.trajs.tobytes()  # bit-exact, NaN payloads included
     assert back.probs.tobytes() == st.probs.tobytes()
     assert not back.trajs.flags.owndata  # a view of the Arrow buffer, not a per-row copy
-    schema = pq.read_schema(path)
-    meta = json.loads(schema.metadata[b"trajbench"])
-    assert (meta["version"], meta["K"], meta["T"]) == (predictions.VERSION, K, T)
-    assert schema.field("trajs").type == pa.list_(pa.float64(), K * T * 2)
+    meta = json.loads(pq.read_metadata(path).metadata[b"trajbench"])
+    assert (meta["version"], meta["K"], meta["T"], meta["coordinates"]) == (
+        predictions.VERSION, K, T, "float64")
+    assert pq.read_schema(path).field("trajs").type == pa.list_(pa.float64(), K * T * 2)
     assert [p.name for p in path.parent.iterdir()] == ["preds.parquet"]  # no temp file left
+
+
+def test_float32_round_trip_rounds_coordinates_once(tmp_path):
+    st = _store()
+    st.trajs[1, 2, 3] = [np.nan, np.inf]
+    back = PredictionStore.read(st.write(tmp_path / "preds.parquet"))  # the default: float32
+    assert back.trajs.dtype == np.float64
+    np.testing.assert_array_equal(back.trajs, st.trajs.astype(np.float32).astype(np.float64))
+    assert back.probs.tobytes() == st.probs.tobytes()  # probabilities stay float64
+    finite = np.isfinite(st.trajs)
+    # half a float32 ulp at city magnitudes (|x| < 8192 m here): 2^-11 m
+    assert np.abs(back.trajs[finite] - st.trajs[finite]).max() <= 2.0 ** -11
+    assert pq.read_schema(tmp_path / "preds.parquet").field("trajs").type == pa.list_(
+        pa.float32(), K * T * 2)
+    again = PredictionStore.read(back.write(tmp_path / "again.parquet"))
+    assert again.trajs.tobytes() == back.trajs.tobytes()  # float32 values survive unchanged
 
 
 def test_empty_store_round_trip(tmp_path):
@@ -105,12 +121,10 @@ def test_failed_write_leaves_old_file_and_no_temp(tmp_path, monkeypatch):
     _store(seed=0).write(path)
     before = path.read_bytes()
 
-    def broken(table, where, **kw):
-        with open(where, "wb") as f:
-            f.write(b"PAR1 half a file")
+    def broken(self, table, **kw):
         raise OSError("disk full")
 
-    monkeypatch.setattr(predictions.pq, "write_table", broken)
+    monkeypatch.setattr(pq.ParquetWriter, "write_table", broken)
     with pytest.raises(OSError, match="disk full"):
         _store(seed=1).write(path)
     with pytest.raises(OSError, match="disk full"):
@@ -134,7 +148,7 @@ def test_read_errors_name_the_file(tmp_path):
         PredictionStore.read(tmp_path / "text.parquet")
 
     table = pq.read_table(good)
-    meta = json.loads(table.schema.metadata[b"trajbench"])
+    meta = json.loads(pq.read_metadata(good).metadata[b"trajbench"])
     pq.write_table(table.replace_schema_metadata(
         {b"trajbench": json.dumps({**meta, "version": 99}).encode()}), tmp_path / "v99.parquet")
     with pytest.raises(StoreError, match=r"v99\.parquet: .*version 99"):
@@ -239,7 +253,7 @@ def test_match_pairs_codes_are_consistent():
 
 def _with_probs(store: PredictionStore, probs: np.ndarray) -> pa.Table:
     """The store's Arrow table with its probabilities replaced (no validation)."""
-    table = store.to_arrow()
+    table = store.to_arrow("float64")
     col = pa.FixedSizeListArray.from_arrays(pa.array(probs.reshape(-1)), store.num_modes)
     return table.set_column(table.schema.get_field_index("probs"), "probs", col)
 

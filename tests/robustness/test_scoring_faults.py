@@ -166,7 +166,7 @@ def _inf_probs(store: PredictionStore, row: int, path: Path) -> Path:
     """`store` written with an infinite probability in `row` (as a foreign tool might)."""
     probs = store.probs.copy()
     probs[row, 2] = np.inf
-    table = store.to_arrow()
+    table = store.to_arrow("float64")
     col = pa.FixedSizeListArray.from_arrays(pa.array(probs.reshape(-1)), store.num_modes)
     pq.write_table(table.set_column(table.schema.get_field_index("probs"), "probs", col), path)
     return path

@@ -325,3 +325,53 @@ def _truth(root):
     from trajbench.evaluation.ground_truth import load_ground_truth
 
     return load_ground_truth(Av2Adapter(), root, "val", progress=False)[0]
+
+
+@pytest.mark.parametrize("multi", [False, True])
+def test_streamed_file_equals_av2s_own_writer(av2_val_gt, av2_val_expected, noisy, tmp_path,
+                                              multi):
+    """Chunks of 4 scenarios from a store file give the table av2's to_parquet writes."""
+    import pyarrow.parquet as pq
+
+    from trajbench.evaluation.store_files import StoreReader
+    from trajbench.submission.av2 import challenge_predictions
+    from trajbench.submission.check import plan_submission
+
+    store = noisy(av2_val_gt, seed=3)
+    path = store.write(tmp_path / "store.parquet")
+    written = PredictionStore.read(path)  # the float32 values the file holds
+    plan = plan_submission(written, "av2", multi, av2_val_expected)
+    preds, _ = challenge_predictions(written, plan)
+    ChallengeSubmission(predictions=preds).to_parquet(tmp_path / "theirs.parquet")
+    ours = tmp_path / "ours.parquet"
+    report = write_submission(StoreReader(path), ours, "av2", multi_world=multi,
+                              expected=av2_val_expected, chunk_scenarios=4)
+    assert report.num_scenarios == 19 and report.num_tracks == len(plan.rows)
+    theirs_table = pq.read_table(tmp_path / "theirs.parquet")
+    ours_table = pq.read_table(ours)
+    assert ours_table.schema.remove_metadata() == theirs_table.schema.remove_metadata()
+    assert ours_table.to_pydict() == theirs_table.to_pydict()  # same rows, same order
+    a = ChallengeSubmission.from_parquet(ours).predictions
+    b = ChallengeSubmission.from_parquet(tmp_path / "theirs.parquet").predictions
+    assert a.keys() == b.keys()
+    for sid in a:
+        np.testing.assert_array_equal(a[sid][0], b[sid][0])
+        for tid in a[sid][1]:
+            np.testing.assert_array_equal(a[sid][1][tid], b[sid][1][tid])
+
+
+def test_streamed_refusal_lists_problems_of_every_chunk(base, av2_val_expected, tmp_path):
+    from trajbench.evaluation.store_files import StoreReader
+
+    ids = base.scenarios()
+    broken = base.take(~np.isin(base.scenario_ids, ids[[1, 17]]))  # one early, one late
+    focal = np.flatnonzero(broken.categories == FOCAL)
+    broken.trajs[focal[9], 0, 3] = np.nan
+    path = broken.write(tmp_path / "s.parquet")
+    out = tmp_path / "sub.parquet"
+    with pytest.raises(SubmissionError) as info:
+        write_submission(StoreReader(path), out, "av2", expected=av2_val_expected,
+                         chunk_scenarios=3, source=str(path))
+    text = str(info.value)
+    assert "3 problem" in text and text.count("scenario has no prediction") == 2
+    assert "non-finite coordinates" in text and not out.exists()

@@ -35,7 +35,8 @@ def eval_request(args: argparse.Namespace) -> EvalRequest:
         overrides=parse_assignments(args.set, "--set"), limit=args.limit,
         cache=Path(args.cache) if args.cache else None, batch_size=args.batch_size,
         device=args.device, precision=args.precision, threads=args.threads,
-        workers=args.workers, deterministic=args.deterministic, progress=not args.no_progress)
+        workers=args.workers, deterministic=args.deterministic, progress=not args.no_progress,
+        tracks=args.tracks, store_coordinates=args.store_coordinates)
 
 
 def eval_argv(request: EvalRequest) -> list[str]:
@@ -57,7 +58,10 @@ def eval_argv(request: EvalRequest) -> list[str]:
                                  ("--device", r.device, d.device),
                                  ("--precision", r.precision, d.precision),
                                  ("--threads", r.threads, None),
-                                 ("--workers", r.workers, None)):
+                                 ("--workers", r.workers, None),
+                                 ("--tracks", r.tracks, d.tracks),
+                                 ("--store-coordinates", r.store_coordinates,
+                                  d.store_coordinates)):
         if value != default:
             argv += [flag, str(value)]
     if r.deterministic:
@@ -90,7 +94,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 def cmd_score(args: argparse.Namespace) -> int:
     from trajbench.evaluation.scoring import score_split, score_summary
-    from trajbench.evaluation.store import PredictionStore
+    from trajbench.evaluation.store_files import StoreReader
     from trajbench.registry import build_adapter
 
     if args.submission:
@@ -99,7 +103,7 @@ def cmd_score(args: argparse.Namespace) -> int:
         raise ValueError("--partial applies to --submission only (and is deprecated): use "
                          "--allow-partial")
     path = store_path(args.predictions)
-    store = PredictionStore.read(path)
+    store = StoreReader(path)  # read chunk by chunk while scoring
     adapter = build_adapter(args.dataset, adapter_options(args))
     check_store_dataset(store.provenance.dataset, args.dataset,
                         adapter.data_format(Path(args.root), args.split or
@@ -157,28 +161,28 @@ def _write_json(path: str | None, result: dict) -> None:
 
 
 def cmd_ensemble(args: argparse.Namespace) -> int:
-    from trajbench.evaluation.ensemble_stores import ensemble_stores
-    from trajbench.evaluation.store import PredictionStore
+    from trajbench.evaluation.ensemble_stores import ensemble_files
+    from trajbench.evaluation.store_files import StoreReader
 
     paths = [store_path(p) for p in args.predictions]
     probs = "broken" if args.drop_non_finite else "raise"
-    stores = [PredictionStore.read(p, non_finite_probs=probs) for p in paths]
-    if len(stores) < 2:
+    members = [StoreReader(p, non_finite_probs=probs) for p in paths]  # read chunk by chunk
+    if len(members) < 2:
         raise ValueError("--predictions: an ensemble needs at least two prediction stores")
-    merged = ensemble_stores(stores, k=args.k, seed=args.seed, multi_world=args.multi_world,
-                             drop_non_finite=args.drop_non_finite,
-                             names=[str(p) for p in paths], progress=not args.no_progress)
     out = store_path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    merged.write(out)
-    dropped = merged.provenance.extra.get("dropped_non_finite")
+    _, prov, rows = ensemble_files(members, out, k=args.k, seed=args.seed,
+                                   multi_world=args.multi_world,
+                                   drop_non_finite=args.drop_non_finite,
+                                   names=[str(p) for p in paths], progress=not args.no_progress,
+                                   coordinates=args.store_coordinates)
+    dropped = prov.extra.get("dropped_non_finite")
     note = ""
     if dropped is not None:
         where = (f"{dropped['scenarios']} scenario(s), {dropped['tracks']} track(s)"
                  if args.multi_world else f"{dropped['tracks']} track(s)")
         note = (f"; dropped {dropped['candidates']} non-finite candidate set(s) "
                 f"({dropped['modes']} modes) in {where}")
-    print(f"ensemble of {len(stores)} stores ({len(merged)} tracks{note}): {out}")
+    print(f"ensemble of {len(members)} stores ({rows} tracks{note}): {out}")
     return 0
 
 
@@ -197,6 +201,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--limit", type=int, help="only the first N scenarios of the split")
     p.add_argument("--out", required=True,
                    help="output folder: predictions.parquet and metrics.json")
+    p.add_argument("--tracks", choices=("scored", "focal", "all"), default=_DEFAULTS.tracks,
+                   help="tracks kept in the store: scored (FOCAL and SCORED, what the "
+                        "single-agent and multi-world protocols score; default), focal, or all "
+                        "(every predicted agent, e.g. for plots or score --agents all)")
+    p.add_argument("--store-coordinates", choices=("float32", "float64"),
+                   default=_DEFAULTS.store_coordinates,
+                   help="precision of the stored city-frame trajectories (default float32: "
+                        "half the size; metrics are those of the stored values, as the "
+                        "submission made from them holds them; float64 keeps the model's "
+                        "output bit for bit)")
     p.add_argument("--cache", help="feature cache root (default: beside the run / output)")
     p.add_argument("--batch-size", type=int, default=_DEFAULTS.batch_size)
     add_device_argument(p)
@@ -240,6 +254,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--multi-world", action="store_true",
                    help="cluster whole AV2 worlds (all scored tracks jointly)")
+    p.add_argument("--store-coordinates", choices=("float32", "float64"), default="float32",
+                   help="precision of the ensemble's stored trajectories (default float32)")
     p.add_argument("--drop-non-finite", action="store_true",
                    help="leave out a store's candidates for a track (its worlds of a scenario "
                         "with --multi-world) when they hold non-finite trajectories or "

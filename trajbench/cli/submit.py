@@ -16,12 +16,12 @@ from trajbench.cli.options import adapter_options, store_path
 
 
 def cmd_submit(args: argparse.Namespace) -> int:
-    from trajbench.evaluation.store import PredictionStore
+    from trajbench.evaluation.store_files import StoreReader
     from trajbench.registry import build_adapter
     from trajbench.submission import expected_tracks, write_submission
 
     source = store_path(args.predictions)
-    store = PredictionStore.read(source)
+    store = StoreReader(source)  # read chunk by chunk while writing
     dataset = args.dataset or store.provenance.dataset
     split = args.split or store.provenance.split
     expected = None
@@ -35,7 +35,7 @@ def cmd_submit(args: argparse.Namespace) -> int:
     report = write_submission(store, args.out, args.format, args.multi_world, expected,
                               tie_break=args.break_ties, prob_edit=args.av1_prob_edit,
                               max_shown=args.max_problems, source=str(source),
-                              renormalize=args.renormalize)
+                              renormalize=args.renormalize, progress=not args.no_progress)
     print(report.summary())
     return 0
 

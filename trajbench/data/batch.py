@@ -48,6 +48,11 @@ class SceneDataset(Dataset):
         mirror_mode: None (no augmentation), "fixed" or "reference".
         mirror_prob: probability that a sample is mirrored (the reference's 0.3).
         seed: augmentation seed; the draw for (seed, epoch, index) is deterministic.
+        indices: serve only these scenes of the cache (cache indices, in this order; e.g. the
+            first N scenes of a full cache, `trajbench.engine.data.PreparedSplit.indices`);
+            None: every scene. ``len`` and item ``i`` follow the subset, and the augmentation
+            draw is keyed on ``i``, the position in the subset, so that a subset serves exactly
+            what a cache of those scenes alone would.
 
     Call `set_epoch` before iterating each epoch, or index with ``(epoch, index)``; worker
     processes copy the dataset when an iterator starts, so `make_loader` (plain indices) refuses
@@ -56,8 +61,17 @@ class SceneDataset(Dataset):
     """
 
     def __init__(self, cache: FeatureCache | str | Path, mirror_mode: MirrorMode | None = None,
-                 mirror_prob: float = 0.3, seed: int = 0) -> None:
+                 mirror_prob: float = 0.3, seed: int = 0,
+                 indices: Sequence[int] | None = None) -> None:
         self.cache = cache if isinstance(cache, FeatureCache) else FeatureCache(cache)
+        self.indices: list[int] | None = None
+        if indices is not None:
+            self.indices = [int(i) for i in indices]
+            n = len(self.cache)
+            bad = [i for i in self.indices if not 0 <= i < n]
+            if bad:
+                raise IndexError(f"scene {bad[0]} out of range for a cache of {n} scenes "
+                                 f"({self.cache.path})")
         self.config = self.cache.feature_config
         self.layout = self.config.layout
         self.mirror_mode = mirror_mode
@@ -69,7 +83,20 @@ class SceneDataset(Dataset):
         self.epoch = epoch
 
     def __len__(self) -> int:
-        return len(self.cache)
+        return len(self.cache) if self.indices is None else len(self.indices)
+
+    def cache_index(self, index: int) -> int:
+        """The cache's index of scene `index` of this dataset (itself without `indices`)."""
+        if self.indices is None:
+            return index
+        if not 0 <= index < len(self.indices):
+            raise IndexError(f"scene {index} out of range for a subset of {len(self.indices)} "
+                             "scenes")
+        return self.indices[index]
+
+    def meta(self, index: int) -> dict[str, Any]:
+        """The metadata of scene `index` of this dataset, without reading its arrays."""
+        return self.cache.meta(self.cache_index(index))
 
     def __getitem__(self, index: int | tuple[int, int]) -> Sample:
         """Scene `index`, or ``(epoch, index)``: that epoch's augmentation draw (what a
@@ -77,7 +104,8 @@ class SceneDataset(Dataset):
         epoch = self.epoch
         if isinstance(index, tuple):
             epoch, index = index
-        meta, prims = dict(self.cache.meta(index)), self.cache.arrays(index)
+        scene = self.cache_index(index)
+        meta, prims = dict(self.cache.meta(scene)), self.cache.arrays(scene)
         ac = sc = prims
         mirrored = False
         if self.mirror_mode is not None:

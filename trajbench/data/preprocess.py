@@ -13,6 +13,12 @@ shard records the size and modification time of every scenario's input files
 changed since is rebuilt (the report lists those files, `PreprocessReport.changed`).
 ``index.json`` is written last and marks the cache complete. Worker processes die with the
 parent (`die_with_parent`): a killed run leaves no orphans writing on.
+
+`find_complete_cache` finds, without building anything, the complete and up-to-date cache of a
+whole split (the folder ``preprocess(..., limit=None)`` fills, `cache_folder`; its shards
+checked as a resumed run checks them, `check_shard`), and `CompleteCache.first` the cache
+indices of the first N files' scenes in it: ``--limit N`` reads those instead of building a
+cache of its own (`trajbench.engine.data.prepare_split`).
 """
 
 from __future__ import annotations
@@ -49,7 +55,7 @@ from trajbench.data.cache import (
 from trajbench.features.builder import build_primitives
 from trajbench.features.config import FeatureConfig
 from trajbench.io import atomic_write_text, remove_stale_temp_files
-from trajbench.locks import hold_cache
+from trajbench.locks import LockedError, hold_cache
 from trajbench.scene import SceneError
 
 log = logging.getLogger(__name__)
@@ -153,6 +159,196 @@ def size_limit_reason(n_agents: int, n_lanes: int, max_agents: int, max_lanes: i
     return "scene too large: " + " and ".join(over)
 
 
+def cache_folder(adapter: DatasetAdapter, split: str, out: str | Path, files: list[str],
+                 config: FeatureConfig, shard_size: int, dataset_name: str | None = None,
+                 max_agents: int = MAX_AGENTS, max_lanes: int = MAX_LANES) -> Path:
+    """The cache folder below `out` that `preprocess` fills with `files` (the split's scenario
+    files, or the first ``limit`` of them): ``<dataset>-<split>-<version>-<inputs>``, the
+    version from the adapter's fingerprint, the feature config and the feature code
+    (`cache_version`), the inputs from the file list, the sharding and non-default scene-size
+    limits (`inputs_digest`)."""
+    name = dataset_name or adapter.name
+    version = cache_version(adapter.fingerprint(), config)
+    limits = None if (max_agents, max_lanes) == (MAX_AGENTS, MAX_LANES) else [max_agents,
+                                                                              max_lanes]
+    return Path(out) / f"{name}-{split}-{version}-{inputs_digest(files, shard_size, limits)}"
+
+
+def check_shard(adapter: DatasetAdapter, path: Path, chunk: list[str]
+                ) -> tuple[dict[str, Any] | None, list[str]]:
+    """Whether the shard at `path` holds the scenario files `chunk` as they are now:
+    ``(metadata, changed)``. ``metadata`` is None when the shard is missing, partial, of another
+    format or of other files (it must be built); else ``changed`` lists the files of `chunk`
+    whose `file_stamp` differs from the one the shard recorded (every file for a shard written
+    before stamps): empty means the shard is up to date, otherwise it must be rebuilt."""
+    meta = read_shard_metadata(path)
+    if meta is None or meta["files"] != chunk:
+        return None, []
+    now = [file_stamp(adapter.input_files(Path(f))) for f in chunk]
+    if meta["stamps"] == now:
+        return meta, []
+    before = meta["stamps"] or [None] * len(chunk)
+    changed = [f for f, a, b in zip(chunk, before, now, strict=True) if a != b]
+    return meta, changed
+
+
+@dataclass(frozen=True)
+class CacheSubset:
+    """The scenes of the first ``total`` scenario files of a split within its full cache."""
+
+    cache_dir: Path
+    #: the cache's scene indices of those files' scenes, in file order
+    indices: list[int]
+    #: scenario files of the subset (some may have been skipped by preprocessing)
+    total: int
+    #: the skipped files of the subset, with their reasons (as in ``index.json``)
+    failures: list[dict[str, str]]
+    #: scenario files and scenes of the whole cache
+    cache_total: int
+    cache_scenes: int
+
+
+@dataclass(frozen=True)
+class CompleteCache:
+    """A complete feature cache of a whole split (`find_complete_cache`)."""
+
+    cache_dir: Path
+    #: every scenario file of the split, in order (the cache's inputs)
+    files: list[str]
+    shard_size: int
+    #: its ``index.json``
+    index: dict[str, Any]
+    #: metadata of the shards found up to date (`read_shard_metadata`), by shard number
+    shards: dict[int, dict[str, Any]]
+
+    def first(self, n: int) -> CacheSubset | None:
+        """The scenes of the first `n` scenario files (all files when `n` exceeds them), or
+        None when they cannot be told apart (their shards were not checked, or a shard's
+        scenes and failures name none of its files).
+
+        Preprocessing keeps every shard's scenes in file order and leaves skipped files out,
+        so those scenes are the cache's first ones; in the shard holding file `n` they are
+        matched to their files by source (the scenes', else the failures')."""
+        n = min(int(n), len(self.files))
+        size = self.shard_size
+        count, failures = 0, []
+        for i in range(-(-n // size)):
+            meta = self.shards.get(i)
+            if meta is None:
+                return None
+            chunk = self.files[i * size : (i + 1) * size]
+            take = min(n - i * size, len(chunk))
+            if take == len(chunk):
+                count += len(meta["scenes"])
+                failures += meta["failures"]
+                continue
+            located = _locate_scenes(meta, chunk)
+            if located is None:
+                return None
+            scene_pos, failed = located
+            count += sum(j < take for j in scene_pos)
+            failures += [rec for j, rec in failed if j < take]
+        return CacheSubset(self.cache_dir, list(range(count)), n, failures,
+                           int(self.index["total"]), int(self.index["scenes"]))
+
+
+def _positions(records: list[dict[str, Any]], pos: dict[str, int]) -> list[int] | None:
+    """The chunk positions of the ``source`` of each of `records`, or None unless every one
+    names a file of the chunk, in increasing order."""
+    out: list[int] = []
+    for record in records:
+        j = pos.get(str(record.get("source")))
+        if j is None or (out and j <= out[-1]):
+            return None
+        out.append(j)
+    return out
+
+
+def _locate_scenes(meta: dict[str, Any], chunk: list[str]
+                   ) -> tuple[list[int], list[tuple[int, dict[str, str]]]] | None:
+    """``(position in chunk of each scene, [(position, failure record)] of the skipped
+    files)`` of one shard of `chunk`, or None when its sources do not tell (`_process_shard`
+    writes one scene or one failure per file, both in file order; a failure's source may be
+    another input of the scene, e.g. an AV2 map)."""
+    scenes, fails = meta["scenes"], meta["failures"]
+    if len(scenes) + len(fails) != len(chunk):
+        return None
+    pos = {f: j for j, f in enumerate(chunk)}
+    scene_pos = _positions(scenes, pos)
+    if scene_pos is None:
+        failed = _positions(fails, pos)
+        if failed is None:
+            return None
+        scene_pos = sorted(set(range(len(chunk))) - set(failed))
+    failed_pos = sorted(set(range(len(chunk))) - set(scene_pos))
+    return scene_pos, list(zip(failed_pos, fails, strict=True))
+
+
+def find_complete_cache(
+    adapter: DatasetAdapter,
+    root: str | Path,
+    split: str,
+    out: str | Path,
+    config: FeatureConfig | None = None,
+    shard_size: int = 128,
+    dataset_name: str | None = None,
+    max_agents: int = MAX_AGENTS,
+    max_lanes: int = MAX_LANES,
+    check_first: int | None = None,
+) -> CompleteCache | None:
+    """The complete, up-to-date cache of the whole split, if there is one; builds nothing.
+
+    That is the folder ``preprocess(adapter, root, split, out, config=config, limit=None,
+    ...)`` fills (`cache_folder`: same adapter, feature config, feature code, file list,
+    sharding and size limits) with its ``index.json`` (the run finished) and every shard
+    holding its files with the stamps they have now (`check_shard`, as `preprocess` decides
+    what to resume). `check_first`: check only the shards of the first `check_first` files
+    (the ones a caller will read; None: every shard). None when there is no such cache, one
+    of those shards is stale or the cache is being written (another process holds its lock).
+    """
+    files = [str(p) for p in adapter.scenario_files(Path(root), split)]
+    if not files:
+        return None
+    config = config or FeatureConfig.for_dataset(adapter.data_format(Path(root), split))
+    cache_dir = cache_folder(adapter, split, out, files, config, shard_size, dataset_name,
+                             max_agents, max_lanes)
+    if not (cache_dir / "index.json").is_file():
+        return None  # (checked before taking the lock: a lock would create the folder)
+    try:
+        # not while a preprocess run writes it (that one removed index.json when it began)
+        with hold_cache(cache_dir, wait=False):
+            return _verified_cache(adapter, cache_dir, files, shard_size, check_first)
+    except LockedError:
+        return None
+    except OSError:  # no lock file to take (a cache we may only read): check it unlocked
+        return _verified_cache(adapter, cache_dir, files, shard_size, check_first)
+
+
+def _verified_cache(adapter: DatasetAdapter, cache_dir: Path, files: list[str], shard_size: int,
+                    check_first: int | None) -> CompleteCache | None:
+    """`cache_dir` as a `CompleteCache` of `files` if its ``index.json`` lists their shards and
+    the shards of the first `check_first` files (None: all) are up to date (`check_shard`)."""
+    chunks = [files[i : i + shard_size] for i in range(0, len(files), shard_size)]
+    n_check = len(chunks) if check_first is None else min(-(-check_first // shard_size),
+                                                           len(chunks))
+    try:
+        index = json.loads((cache_dir / "index.json").read_text())
+        listed = index["shards"]
+        if int(index["total"]) != len(files) or len(listed) != len(chunks):
+            return None
+        shards: dict[int, dict[str, Any]] = {}
+        for i in range(n_check):
+            path = shard_path(cache_dir, i)
+            meta, stale = check_shard(adapter, path, chunks[i])
+            if (meta is None or stale or listed[i]["scenes"] != len(meta["scenes"])
+                    or listed[i]["file"] != str(path.relative_to(cache_dir))):
+                return None
+            shards[i] = meta
+    except (OSError, ValueError, KeyError, TypeError):
+        return None  # an unreadable index.json: not a cache to use
+    return CompleteCache(cache_dir, files, shard_size, index, shards)
+
+
 def _process_shard(
     adapter: DatasetAdapter, files: list[str], split: str, config: FeatureConfig, out: str,
     max_agents: int = MAX_AGENTS, max_lanes: int = MAX_LANES,
@@ -220,10 +416,8 @@ def preprocess(
     config = config or FeatureConfig.for_dataset(adapter.data_format(Path(root), split))
     if limit is not None:
         files = files[:limit]
-    version = cache_version(adapter.fingerprint(), config)
-    limits = None if (max_agents, max_lanes) == (MAX_AGENTS, MAX_LANES) else [max_agents,
-                                                                              max_lanes]
-    cache_dir = Path(out) / f"{name}-{split}-{version}-{inputs_digest(files, shard_size, limits)}"
+    cache_dir = cache_folder(adapter, split, out, files, config, shard_size, name, max_agents,
+                             max_lanes)
     # one writer per cache folder: a second process (another eval, a torchrun rank's twin)
     # waits here, then finds the shards written and resumes them
     with hold_cache(cache_dir):
@@ -241,16 +435,11 @@ def preprocess(
         chunks = [files[i : i + shard_size] for i in range(0, len(files), shard_size)]
         todo, resumed, changed = [], 0, []
         for i, chunk in enumerate(chunks):
-            meta = read_shard_metadata(shard_path(cache_dir, i))
-            if meta is None or meta["files"] != chunk:
-                todo.append(i)
-                continue
-            now = [file_stamp(adapter.input_files(Path(f))) for f in chunk]
-            if meta["stamps"] == now:
+            meta, stale = check_shard(adapter, shard_path(cache_dir, i), chunk)
+            if meta is not None and not stale:
                 resumed += 1
                 continue
-            before = meta["stamps"] or [None] * len(chunk)
-            changed += [f for f, a, b in zip(chunk, before, now, strict=True) if a != b]
+            changed += stale
             todo.append(i)
 
         pending = set(todo)

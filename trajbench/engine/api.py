@@ -201,4 +201,5 @@ def _evaluate(request: EvalRequest, device: torch.device, precision: str) -> Eva
         cache = Path(request.cache) if request.cache else out.resolve().parent / "cache"
     return evaluate_model(model, provenance, adapter, root, out, cache, limit,
                           request.batch_size, device, progress=request.progress,
-                          precision=precision, num_workers=request.workers)
+                          precision=precision, num_workers=request.workers,
+                          tracks=request.tracks, coordinates=request.store_coordinates)

@@ -13,6 +13,7 @@ import functools
 import hashlib
 import json
 import os
+import time
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,7 +25,7 @@ from torch.utils.data import DataLoader
 
 from trajbench.adapter import DatasetAdapter
 from trajbench.data.batch import SceneDataset, collate_scenes, worker_init_fn
-from trajbench.data.preprocess import PreprocessReport, preprocess
+from trajbench.data.preprocess import PreprocessReport, find_complete_cache, preprocess
 from trajbench.features.config import FeatureConfig
 from trajbench.io import stable_digest
 
@@ -51,36 +52,93 @@ def data_fingerprint(adapter, root: str | Path, split: str, limit: int | None) -
 
 @dataclass(frozen=True)
 class PreparedSplit:
-    """A split preprocessed into the feature cache: its folder, layout and preprocess report."""
+    """A split preprocessed into the feature cache: its folder, layout and preprocess report.
+
+    `indices`: the scenes of `cache_dir` that make up the split (cache indices, in file order)
+    when only part of the cache does (``--limit N`` served by the full split's cache:
+    `prepare_split` with ``reuse_full_cache``); None: every scene of the cache. Read the split
+    with `dataset` (or ``SceneDataset(cache_dir, indices=indices)``), never with
+    ``SceneDataset(cache_dir)`` alone.
+    """
 
     cache_dir: Path
     layout: str
     report: PreprocessReport
+    indices: list[int] | None = None
+
+    def dataset(self, **kwargs: Any) -> SceneDataset:
+        """The split's `SceneDataset` (`kwargs`: its augmentation settings)."""
+        return SceneDataset(self.cache_dir, indices=self.indices, **kwargs)
 
 
 def prepare_split(adapter: DatasetAdapter, dataset: str, root: str | Path, split: str,
                   cache_root: str | Path, *, config: FeatureConfig | None = None,
                   limit: int | None = None, layout: str | None = None,
-                  progress: bool = True) -> PreparedSplit:
+                  progress: bool = True, reuse_full_cache: bool = False) -> PreparedSplit:
     """Preprocess (resumably, shared by version hash) one split into ``cache_root``.
 
     `config`: the feature config (default: the data layout's preset); `layout`: the layout the
     predictor needs (a mismatch with the data's is refused). Raises ValueError when no scenario
     of the split could be preprocessed; skipped scenarios are printed and kept in the report.
+
+    `reuse_full_cache` (with a `limit`): when ``cache_root`` holds a complete cache of the
+    whole split (same adapter, feature config and code) whose shards of the first `limit`
+    files are up to date (`trajbench.data.preprocess.find_complete_cache`), nothing is built:
+    the result is that cache with `PreparedSplit.indices` naming the scenes of the first
+    `limit` scenario files (``adapter.scenario_files(...)[:limit]``, the scenes a ``--limit``
+    cache would hold, in the same order), and one line says so. Otherwise, and without the
+    flag, the first `limit` files get a cache of their own, as before. Opt-in because the
+    caller must read the split through `PreparedSplit.indices` (`PreparedSplit.dataset`).
     """
     data_layout = adapter.data_format(Path(root), split)
     if layout is not None and layout != data_layout:
         raise ValueError(f"{root}/{split} holds {data_layout} data but the predictor needs "
                          f"the {layout} layout")
-    report = preprocess(adapter, root, split, cache_root,
-                        config=config or FeatureConfig.for_dataset(data_layout), limit=limit,
+    config = config or FeatureConfig.for_dataset(data_layout)
+    if reuse_full_cache and isinstance(limit, int) and not isinstance(limit, bool) and limit >= 1:
+        reused = _from_full_cache(adapter, dataset, root, split, cache_root, config, limit,
+                                  data_layout)
+        if reused is not None:
+            return reused
+    report = preprocess(adapter, root, split, cache_root, config=config, limit=limit,
                         progress=progress, dataset_name=dataset)
+    return _checked(PreparedSplit(Path(report.cache_dir), data_layout, report), split, root)
+
+
+def _from_full_cache(adapter: DatasetAdapter, dataset: str, root: str | Path, split: str,
+                     cache_root: str | Path, config: FeatureConfig, limit: int,
+                     data_layout: str) -> PreparedSplit | None:
+    """The first `limit` files' scenes of the split's complete cache (`prepare_split`), or None
+    when there is none up to date for them."""
+    t0 = time.perf_counter()
+    full = find_complete_cache(adapter, root, split, cache_root, config=config,
+                               dataset_name=dataset, check_first=limit)
+    subset = full.first(limit) if full is not None else None
+    if full is None or subset is None:
+        return None
+    whole = subset.total == subset.cache_total
+    skipped = f" ({len(subset.indices)} cached, {len(subset.failures)} skipped by " \
+              "preprocessing)" if subset.failures else ""
+    print(f"using the first {subset.total} of {subset.cache_total} scenarios of the full cache "
+          f"{subset.cache_dir}{skipped}")
+    shards = -(-subset.total // full.shard_size)  # the shards read (resumed)
+    report = PreprocessReport(subset.cache_dir, subset.total, len(subset.indices),
+                              len(subset.failures), shards, 0, time.perf_counter() - t0,
+                              list(subset.failures))
+    return _checked(PreparedSplit(subset.cache_dir, data_layout, report,
+                                  None if whole else subset.indices), split, root)
+
+
+def _checked(prepared: PreparedSplit, split: str, root: str | Path) -> PreparedSplit:
+    """`prepared`, after refusing a split without a single scene and printing the skipped
+    (and the rebuilt) scenarios."""
+    report = prepared.report
     if report.succeeded == 0:
         raise ValueError(f"split {split!r} under {root}: no scenario could be preprocessed\n"
                          + report.summary())
     if report.failed or report.changed:
         print(report.summary())
-    return PreparedSplit(Path(report.cache_dir), data_layout, report)
+    return prepared
 
 
 def derive_seed(*parts: int | str) -> int:

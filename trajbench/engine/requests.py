@@ -134,7 +134,10 @@ class EvalRequest:
     ``precision``: of the forward passes (``auto`` resolved for ``device`` where it runs); the
     store's provenance and ``metrics.json`` record the one that ran (and a run's training
     precision). ``device`` (default ``auto``), ``workers`` (None: the device's default),
-    ``deterministic``, ``threads`` and ``progress`` are runtime choices.
+    ``deterministic``, ``threads`` and ``progress`` are runtime choices. ``tracks``: the
+    tracks the store keeps (``scored``: FOCAL and SCORED, what the protocols score; ``focal``;
+    ``all``); ``store_coordinates``: the precision of its trajectories (``float32`` /
+    ``float64``, `trajbench.evaluation.store_files`).
     """
 
     out: Path
@@ -155,10 +158,17 @@ class EvalRequest:
     workers: int | None = None
     deterministic: bool = False
     progress: bool = True
+    tracks: str = "scored"
+    store_coordinates: str = "float32"
 
     def __post_init__(self) -> None:
         _check_precision(self.precision)
         check_device(self.device)
+        if self.tracks not in ("scored", "focal", "all"):
+            raise ValueError(f"--tracks must be scored, focal or all, got {self.tracks!r}")
+        if self.store_coordinates not in ("float32", "float64"):
+            raise ValueError(f"--store-coordinates must be float32 or float64, got "
+                             f"{self.store_coordinates!r}")
         check_workers(self.workers)
         for flag, value in (("--threads", self.threads), ("--limit", self.limit),
                             ("--batch-size", self.batch_size)):

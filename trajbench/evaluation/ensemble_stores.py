@@ -16,6 +16,7 @@ member is an error either way.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -23,12 +24,14 @@ from tqdm.auto import tqdm
 
 from trajbench.ensemble import kmeans_ensemble, kmeans_ensemble_worlds
 from trajbench.evaluation.store import (
+    DEFAULT_COORDINATES,
     PredictionStore,
     Provenance,
     match_pairs,
     pair_codes,
     scenario_slots,
 )
+from trajbench.evaluation.store_files import CHUNK_SCENARIOS, StoreReader, StoreWriter
 from trajbench.io import stable_digest
 from trajbench.scene import TrackCategory
 
@@ -89,6 +92,7 @@ def ensemble_stores(
     drop_non_finite: bool = False,
     names: Sequence[str] | None = None,
     progress: bool = False,
+    bar: tqdm | None = None,
 ) -> PredictionStore:
     """Probability-weighted K-means ensemble of M stores of one split (reference section 8).
 
@@ -102,7 +106,8 @@ def ensemble_stores(
     e.g. the paths) are used in the messages. The result's provenance: predictor
     ``"ensemble"``, ``extra["members"]`` = the members', ``extra["dropped_non_finite"]`` with
     `drop_non_finite`: ``{"candidates": (member, track) pairs left out, "modes": their modes,
-    "tracks" / "scenarios": those affected, "by_member": candidates per member}``.
+    "tracks" / "scenarios": those affected, "by_member": candidates per member}``. `bar`: an
+    open progress bar to advance instead of a new one (`ensemble_files`).
     """
     _check_compatible(stores)
     feats = "endpoint" if features == "endpoints" else features
@@ -131,7 +136,9 @@ def ensemble_stores(
     run = _ensemble_worlds if multi_world else _ensemble_tracks
     unit = "scenarios" if multi_world else "tracks"
     total = len(np.unique(ref.scenario_ids)) if multi_world else len(ref)
-    bar = tqdm(total=total, desc="ensemble", unit=unit, disable=not progress)
+    own_bar = bar is None
+    if bar is None:
+        bar = tqdm(total=total, desc="ensemble", unit=unit, disable=not progress)
     if keep_rows.all():
         run(aligned, opts, trajs, probs, bar)
     else:
@@ -150,24 +157,40 @@ def ensemble_stores(
             sub_t, sub_p = np.zeros((len(rows), k, ref.num_steps, 2)), np.zeros((len(rows), k))
             run([aligned[m].take(rows) for m in members.tolist()], sub_opts, sub_t, sub_p, bar)
             trajs[rows], probs[rows] = sub_t, sub_p
-    bar.close()
+    if own_bar:
+        bar.close()
+    prov = ensemble_provenance([st.provenance for st in stores], k, feats, init, seed,
+                               multi_world, reference_model,
+                               _dropped(keep_rows, ref) if drop_non_finite else None)
+    return PredictionStore(ref.scenario_ids, ref.track_ids, ref.categories, trajs, probs, prov)
+
+
+def _dropped(keep_rows: np.ndarray, ref: PredictionStore) -> dict[str, Any]:
+    """The ``dropped_non_finite`` record of a ``[R, M]`` keep mask over `ref`'s rows."""
+    dropped = ~keep_rows
+    hit = dropped.any(1)
+    return {"candidates": int(dropped.sum()), "modes": int(dropped.sum()) * ref.num_modes,
+            "tracks": int(hit.sum()), "scenarios": len(np.unique(ref.scenario_ids[hit])),
+            "by_member": dropped.sum(0).tolist()}
+
+
+def ensemble_provenance(members: Sequence[Provenance], k: int, feats: str | Sequence[int],
+                        init: str, seed: int, multi_world: bool, reference_model: int,
+                        dropped: Mapping[str, Any] | None) -> Provenance:
+    """The provenance of an ensemble of members of provenances `members`: predictor
+    ``"ensemble"``, the members' provenances and the parameters (and `dropped`)."""
+    ref = members[0]
     params = {"k": k, "features": feats if isinstance(feats, str) else list(feats),
               "init": init, "seed": seed, "multi_world": multi_world,
               "reference_model": reference_model}
-    members_prov = [s.provenance.to_dict() for s in stores]
+    members_prov = [m.to_dict() for m in members]
     digest = stable_digest([params, [m["config_hash"] for m in members_prov],
                             [m["run_id"] for m in members_prov]])
     extra: dict[str, Any] = {"members": members_prov, "ensemble": params}
-    if drop_non_finite:
-        dropped = ~keep_rows
-        hit = dropped.any(1)
-        extra["dropped_non_finite"] = {
-            "candidates": int(dropped.sum()), "modes": int(dropped.sum()) * ref.num_modes,
-            "tracks": int(hit.sum()), "scenarios": len(np.unique(ref.scenario_ids[hit])),
-            "by_member": dropped.sum(0).tolist()}
-    prov = Provenance(dataset=ref.provenance.dataset, split=ref.provenance.split,
-                      predictor="ensemble", config_hash=digest, extra=extra)
-    return PredictionStore(ref.scenario_ids, ref.track_ids, ref.categories, trajs, probs, prov)
+    if dropped is not None:
+        extra["dropped_non_finite"] = dict(dropped)
+    return Provenance(dataset=ref.dataset, split=ref.split, predictor="ensemble",
+                      config_hash=digest, extra=extra)
 
 
 def _ensemble_tracks(aligned: Sequence[PredictionStore], opts: Mapping[str, Any],
@@ -215,4 +238,99 @@ def _ensemble_worlds(aligned: Sequence[PredictionStore], opts: Mapping[str, Any]
         bar.update(c1 - c0)
 
 
-__all__ = ["ensemble_stores"]
+def ensemble_files(
+    members: Sequence[StoreReader | PredictionStore],
+    out: str | Path,
+    k: int = 6,
+    features: str | Sequence[int] = "endpoint",
+    init: str = "kmeans++",
+    seed: int = 0,
+    multi_world: bool = False,
+    reference_model: int = 0,
+    *,
+    drop_non_finite: bool = False,
+    names: Sequence[str] | None = None,
+    progress: bool = False,
+    chunk_scenarios: int = CHUNK_SCENARIOS,
+    coordinates: str = DEFAULT_COORDINATES,
+) -> tuple[Path, Provenance, int]:
+    """`ensemble_stores` of M stores (files or in memory) written to the store file `out`,
+    `chunk_scenarios` scenarios at a time: the members are read in step (each member's rows up
+    to the last scenario of member 0's chunk), aligned and checked per chunk, clustered and
+    appended, so memory is bounded by M chunks. Tracks and worlds are clustered independently
+    with the same seed, so the file equals one `ensemble_stores` call on the whole stores.
+    Returns ``(path, provenance, rows)``; raises as `ensemble_stores` does (the first chunk
+    that differs is named), and on a member that covers other scenarios than member 0."""
+    if len(members) < 1:
+        raise ValueError("ensemble_files needs at least one store")
+    labels = list(names) if names is not None else [f"store {i}" for i in range(len(members))]
+    ref = members[0]
+    for i, member in enumerate(members[1:], start=1):
+        a, b = ref.provenance, member.provenance
+        if (a.dataset, a.split) != (b.dataset, b.split):
+            raise ValueError(f"{labels[i]} is {b.dataset}/{b.split}, {labels[0]} is "
+                             f"{a.dataset}/{a.split}: cannot ensemble different splits")
+        if (member.num_modes, member.num_steps) != (ref.num_modes, ref.num_steps):
+            raise ValueError(f"{labels[i]} has [K, T] = [{member.num_modes}, "
+                             f"{member.num_steps}], {labels[0]} has [{ref.num_modes}, "
+                             f"{ref.num_steps}]")
+    ref_scenarios = ref.scenarios()
+    for i, member in enumerate(members[1:], start=1):
+        theirs = member.scenarios()
+        if not np.array_equal(theirs, ref_scenarios):
+            diff = np.setxor1d(theirs, ref_scenarios)
+            raise ValueError(f"{labels[i]} covers other scenarios than {labels[0]} "
+                             f"({len(diff)} differ, e.g. {diff[:3].tolist()})")
+    feats = "endpoint" if features == "endpoints" else features
+    rows_total = (ref.num_rows if isinstance(ref, StoreReader) else len(ref))
+    total = len(ref_scenarios) if multi_world else rows_total
+    cursors = [m.cursor() for m in members]
+    dropped: dict[str, Any] | None = None
+    rows = 0
+    # the bar opens after the first chunk, so that a refusal there is the only output
+    bar: tqdm | None = None
+    broken_probs = [0] * len(members)  # rows read as broken (non-finite probabilities)
+    with StoreWriter(out, ensemble_provenance([m.provenance for m in members], k, feats, init,
+                                              seed, multi_world, reference_model, None),
+                     k, ref.num_steps, coordinates) as writer:
+        while (first := cursors[0].next_chunk(chunk_scenarios)) is not None:
+            last = str(first.scenario_ids[-1])
+            chunk = [first] + [c.through(last) for c in cursors[1:]]
+            for i, member in enumerate(chunk):
+                broken_probs[i] += int(member.provenance.extra.get("non_finite_probs_rows", 0))
+            part = ensemble_stores(chunk, k=k, features=feats, init=init, seed=seed,
+                                   multi_world=multi_world, reference_model=reference_model,
+                                   drop_non_finite=drop_non_finite, names=labels)
+            if bar is None:
+                bar = tqdm(total=total, desc="ensemble",
+                           unit="scenarios" if multi_world else "tracks", disable=not progress)
+            bar.update(len(part.scenarios()) if multi_world else len(part))
+            writer.append(part)
+            rows += len(part)
+            if drop_non_finite:
+                got = part.provenance.extra["dropped_non_finite"]
+                if dropped is None:
+                    dropped = {key: 0 for key in got} | {"by_member": [0] * len(members)}
+                for key, value in got.items():
+                    dropped[key] = ([a + b for a, b in zip(dropped[key], value, strict=True)]
+                                    if key == "by_member" else dropped[key] + value)
+        if bar is not None:
+            bar.close()
+        for i, cursor in enumerate(cursors[1:], start=1):
+            left = cursor.rest()
+            if len(left):
+                raise ValueError(f"{labels[i]} has rows after the last scenario of "
+                                 f"{labels[0]} (scenario {left.scenario_ids[0]})")
+        if drop_non_finite and dropped is None:
+            dropped = {"candidates": 0, "modes": 0, "tracks": 0, "scenarios": 0,
+                       "by_member": [0] * len(members)}
+        provs = [m.provenance if not n else Provenance(**{**m.provenance.to_dict(), "extra": {
+            **m.provenance.extra, "non_finite_probs_rows": n}})
+            for m, n in zip(members, broken_probs, strict=True)]
+        prov = ensemble_provenance(provs, k, feats, init, seed, multi_world, reference_model,
+                                   dropped)
+        path = writer.close(prov)
+    return path, prov, rows
+
+
+__all__ = ["ensemble_files", "ensemble_provenance", "ensemble_stores"]

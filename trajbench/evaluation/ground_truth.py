@@ -8,7 +8,7 @@ to load are listed (file + reason) and skipped; a broken set-up (`DatasetConfigE
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -143,9 +143,15 @@ def _empty_ground_truth(future_steps: int, observed_steps: int) -> GroundTruth:
 
 def _load_scenes(adapter: DatasetAdapter, files: Sequence[Path], split: str, tracks: str,
                  wanted: set[str] | None, progress: bool, parts: list[GroundTruth],
-                 failures: list[dict[str, str]]) -> None:
-    """Load `files`, appending their ground truth to `parts` and their failures to `failures`."""
-    for path in tqdm(files, disable=not progress, unit="scene", desc=f"ground truth {split}"):
+                 failures: list[dict[str, str]], bar: tqdm | None = None) -> None:
+    """Load `files`, appending their ground truth to `parts` and their failures to `failures`
+    (`bar`: an open progress bar to advance instead of a new one)."""
+    own = bar is None
+    if bar is None:
+        bar = tqdm(total=len(files), disable=not progress, unit="scene",
+                   desc=f"ground truth {split}")
+    for path in files:
+        bar.update(1)
         try:
             scene = adapter.load(Path(path), split)
         except DatasetConfigError:
@@ -161,6 +167,52 @@ def _load_scenes(adapter: DatasetAdapter, files: Sequence[Path], split: str, tra
         if wanted is not None and sid not in wanted:
             continue
         parts.append(scene_ground_truth(scene, tracks))
+    if own:
+        bar.close()
+
+
+def scenario_file_map(adapter: DatasetAdapter, root: str | Path, split: str) -> dict[str, Path]:
+    """``{scenario id: file}`` of every file of `split` (``adapter.scenario_id``: no load for
+    adapters whose file names carry the id, one load per file for the others)."""
+    return {adapter.scenario_id(Path(f), split): Path(f)
+            for f in adapter.scenario_files(Path(root), split)}
+
+
+def ground_truth_chunks(
+    adapter: DatasetAdapter,
+    root: str | Path,
+    split: str,
+    chunks: Iterable[Sequence[str] | np.ndarray],
+    tracks: str = "scored",
+    progress: bool = True,
+    files: Mapping[str, Path] | None = None,
+    total: int | None = None,
+    desc: str | None = None,
+) -> Iterator[tuple[GroundTruth, list[dict[str, str]]]]:
+    """The ground truth of `split` chunk by chunk: for each list of scenario ids in `chunks`
+    (ascending), ``(GroundTruth of those scenarios, failures)``, as `load_ground_truth` gives
+    for them; memory is bounded by one chunk. `files`: `scenario_file_map` when the caller has
+    it; an id no file holds is left out. One progress bar over `total` scenarios (`desc`)."""
+    if tracks not in TRACKS:
+        raise ValueError(f"tracks must be one of {TRACKS}, got {tracks!r}")
+    by_id = scenario_file_map(adapter, root, split) if files is None else files
+    with tqdm(total=total, disable=not progress, unit="scene",
+              desc=desc or f"ground truth {split}") as bar:
+        for chunk in chunks:
+            wanted = [str(s) for s in chunk]
+            paths = [by_id[s] for s in wanted if s in by_id]
+            parts: list[GroundTruth] = []
+            failures: list[dict[str, str]] = []
+            _load_scenes(adapter, paths, split, tracks, set(wanted), progress, parts, failures,
+                         bar)
+            if not parts:
+                yield _empty_ground_truth(adapter.future_steps, adapter.observed_steps), failures
+                continue
+            steps = {p.num_steps for p in parts}
+            if len(steps) > 1:
+                raise ValueError(f"{root}/{split}: scenarios have different future lengths "
+                                 f"{steps}")
+            yield GroundTruth.concat(parts), failures
 
 
 def load_ground_truth(
@@ -203,4 +255,5 @@ def load_ground_truth(
     return GroundTruth.concat(parts), failures
 
 
-__all__ = ["TRACKS", "GroundTruth", "category_mask", "load_ground_truth", "scene_ground_truth"]
+__all__ = ["TRACKS", "GroundTruth", "category_mask", "ground_truth_chunks", "load_ground_truth",
+           "scenario_file_map", "scene_ground_truth"]

@@ -53,13 +53,19 @@ import numpy as np
 import torch
 
 from trajbench.adapter import DatasetAdapter
-from trajbench.evaluation.ground_truth import GroundTruth, category_mask, load_ground_truth
+from trajbench.evaluation.ground_truth import (
+    GroundTruth,
+    category_mask,
+    ground_truth_chunks,
+    scenario_file_map,
+)
 from trajbench.evaluation.results import json_safe
 from trajbench.evaluation.store import (
     PredictionStore,
     match_pairs,
     scenario_slots,
 )
+from trajbench.evaluation.store_files import CHUNK_SCENARIOS, StoreReader, open_store
 from trajbench.metrics import (
     MISS_THRESHOLD,
     MetricAccumulator,
@@ -431,11 +437,13 @@ def _score_worlds(store, gt, ks, groups, allow_missing, miss_threshold, edges,
     per_scenario: dict[str, list] = {"scenario_ids": uniq.tolist()}
     per_scenario.update({key: _floats(v) for key, v in metrics.items()})
     pooled: dict[str, float] = {}
+    pooled_counts: dict[str, list[int]] = {}
     for budget in ks if per else []:
         per_scenario[f"best_world_k{budget}"] = per[f"best_world_k{budget}"].tolist()
         num = per["num_scored"]
         misses = torch.nansum(per[f"actor_mr_k{budget}"] * num).round()
         pooled[f"actor_mr_pooled_k{budget}"] = float(misses / num.sum())
+        pooled_counts[f"actor_mr_pooled_k{budget}"] = [int(misses), int(num.sum())]
     per_scenario["num_scored"] = np.bincount(scen, minlength=s).tolist()
     per_scenario["cv_fde"] = _floats(cv)
     missing = _missing_report(store, gt, all_rows, all_idx, bad)
@@ -447,8 +455,73 @@ def _score_worlds(store, gt, ks, groups, allow_missing, miss_threshold, edges,
                    "non_finite": "a world with a non-finite scored track counts as +inf: it "
                                  "never wins, and a scenario without a finite kept world has "
                                  "+inf errors"}
-    return _result("av2_multi", ks, acc, s, len(rows), conventions, missing, per_scenario,
-                   _non_finite(store, idx, metrics), pooled)
+    result = _result("av2_multi", ks, acc, s, len(rows), conventions, missing, per_scenario,
+                     _non_finite(store, idx, metrics), pooled)
+    result["pooled_counts"] = pooled_counts
+    return result
+
+
+# --- merging the scores of chunks ----------------------------------------------------------------
+
+
+def merge_scores(parts: Sequence[Mapping[str, Any]],
+                 extra_scenarios: Sequence[str] = ()) -> dict[str, Any]:
+    """One `score_store` result of the results of disjoint, ascending scenario chunks.
+
+    Bit for bit what one call on the whole store gives: means come from the merged exact
+    accumulators, per-scenario lists are concatenated (chunks ascending), counts add up, pooled
+    miss rates are recomputed from their merged counts. `extra_scenarios`: store scenarios that
+    no chunk saw (after the last one), added to ``missing["not_in_ground_truth"]``.
+    """
+    if not parts:
+        raise ValueError("merge_scores needs at least one result")
+    first = parts[0]
+    acc = MetricAccumulator()
+    for part in parts:
+        acc.merge(MetricAccumulator.from_state_dict(part["accumulator"]))
+    computed = acc.compute()
+    overall = dict(computed["overall"])
+    counts: dict[str, list[int]] = {}
+    for part in parts:
+        for name, (hits, total) in part.get("pooled_counts", {}).items():
+            have = counts.setdefault(name, [0, 0])
+            have[0], have[1] = have[0] + hits, have[1] + total
+    for name, (hits, total) in counts.items():
+        overall[name] = hits / total
+    keys = list(dict.fromkeys(k for part in parts for k in part["per_scenario"]))
+    per_scenario = {k: [v for part in parts for v in part["per_scenario"].get(k, [])]
+                    for k in keys}
+    non_finite_tracks: dict[str, int] = {}
+    for part in parts:
+        for name, n in part["non_finite_tracks"].items():
+            non_finite_tracks[name] = non_finite_tracks.get(name, 0) + int(n)
+    broken = [row for part in parts for row in part["non_finite_predictions"]["first"]]
+    missing = {
+        "scenarios": [s for part in parts for s in part["missing"]["scenarios"]],
+        "tracks": sum(int(part["missing"]["tracks"]) for part in parts),
+        "scenarios_dropped": [s for part in parts for s in part["missing"]["scenarios_dropped"]],
+        "not_in_ground_truth": sorted(
+            [s for part in parts for s in part["missing"]["not_in_ground_truth"]]
+            + [str(s) for s in extra_scenarios]),
+    }
+    merged = {
+        **{k: v for k, v in first.items() if k not in ("accumulator", "pooled_counts")},
+        "num_scenarios": sum(int(part["num_scenarios"]) for part in parts),
+        "num_tracks": sum(int(part["num_tracks"]) for part in parts),
+        "metrics": overall,
+        "breakdowns": computed["by"],
+        "omitted": acc.omitted()["overall"],
+        "non_finite_tracks": non_finite_tracks,
+        "non_finite_predictions": {
+            "tracks": sum(int(part["non_finite_predictions"]["tracks"]) for part in parts),
+            "first": broken[:SHOWN_IDS]},
+        "missing": missing,
+        "per_scenario": per_scenario,
+        "accumulator": acc.state_dict(),
+    }
+    if counts:
+        merged["pooled_counts"] = counts
+    return merged
 
 
 # --- split-level scoring -----------------------------------------------------------------------
@@ -527,7 +600,7 @@ def default_protocol(adapter: DatasetAdapter, root: str | Path, split: str) -> s
 
 
 def score_split(
-    store: PredictionStore,
+    store: PredictionStore | StoreReader | str | Path,
     adapter: DatasetAdapter,
     root: str | Path,
     split: str | None = None,
@@ -536,9 +609,13 @@ def score_split(
     allow_partial: bool = False,
     source: str = "the store",
     progress: bool = True,
+    chunk_scenarios: int = CHUNK_SCENARIOS,
     **options: Any,
 ) -> dict[str, Any]:
-    """`score_store` of `store` against the ground truth of `split` (default: the store's).
+    """`score_store` of `store` against the ground truth of `split` (default: the store's),
+    streamed: `chunk_scenarios` scenarios of the store and of the ground truth at a time
+    (`merge_scores`; the result equals one call on the whole store). `store` may be a store in
+    memory, an open `StoreReader` or a path.
 
     Raises `CoverageError` (one line: the first ids and the counts) when the store's provenance
     split is not `split`, when a scenario of the split has no prediction, a store scenario is
@@ -548,14 +625,16 @@ def score_split(
     an error. `protocol` defaults to `default_protocol`; `options` go to `score_store`.
     The result also holds ``ground_truth_failures`` (scenarios whose ground truth failed).
     """
-    store_split = store.provenance.split
+    src = open_store(store)
+    store_split = src.provenance.split
     split = split or store_split
     if split != store_split and not allow_partial:
         raise CoverageError(f"{source} holds predictions for split {store_split!r} (its "
                             f"provenance), not {split!r}: score it with --split {store_split}, "
                             f"or --allow-partial to score the scenarios both hold")
-    ids = split_scenarios(adapter, root, split)
-    have = store.scenarios()
+    files = scenario_file_map(adapter, root, split)
+    ids = np.unique(np.array(list(files), dtype=str))
+    have = src.scenarios()
     both = np.intersect1d(have, ids)
     if not len(both):
         raise CoverageError(f"none of the {len(have)} scenario(s) of {source} "
@@ -564,29 +643,51 @@ def score_split(
     protocol = protocol or default_protocol(adapter, root, split)
     if protocol not in PROTOCOLS:
         raise ValueError(f"protocol must be one of {PROTOCOLS}, got {protocol!r}")
-    truth, failures = load_ground_truth(adapter, Path(root), split, scenario_ids=both.tolist(),
-                                        progress=progress)
     tracks = "scored" if protocol == "av2_multi" else "focal"
-    rows = np.flatnonzero(category_mask(truth.categories, tracks))
-    lost = rows[match_pairs(store.pairs(), (truth.scenario_ids[rows], truth.track_ids[rows])) < 0]
+    missing_scenarios = np.setdiff1d(ids, have).tolist()
+    extra_scenarios = np.setdiff1d(have, ids).tolist()
+    if (missing_scenarios or extra_scenarios or split != store_split) and not allow_partial:
+        raise CoverageError(_coverage_message(source, root, split, Coverage(
+            split, store_split, len(ids), len(have), tracks, missing_scenarios,
+            extra_scenarios, [], [])))
+    chunks = [both[c:c + chunk_scenarios] for c in range(0, len(both), chunk_scenarios)]
+    cursor = src.cursor()
+    parts: list[dict[str, Any]] = []
+    failures: list[dict[str, str]] = []
+    lost: list[list[str]] = []
+    loaded: list[np.ndarray] = []
+    for chunk, (truth, failed) in zip(chunks, ground_truth_chunks(
+            adapter, root, split, chunks, progress=progress, files=files, total=len(both),
+            desc=f"score {split}"),
+            strict=True):
+        part = cursor.through(str(chunk[-1]))
+        failures += failed
+        loaded.append(truth.scenarios())
+        rows = np.flatnonzero(category_mask(truth.categories, tracks))
+        gone = rows[match_pairs(part.pairs(), (truth.scenario_ids[rows],
+                                               truth.track_ids[rows])) < 0]
+        lost += [[str(truth.scenario_ids[r]), str(truth.track_ids[r])] for r in gone.tolist()]
+        if lost and not allow_partial:
+            continue  # refused below: only the coverage is still collected
+        parts.append(score_store(part, truth, protocol=protocol, allow_missing=allow_partial,
+                                 **options))
+    tail = cursor.rest().scenarios().tolist()  # store scenarios after the split's last
     coverage = Coverage(
         split=split, store_split=store_split, split_scenarios=len(ids),
-        store_scenarios=len(have), tracks=tracks,
-        missing_scenarios=np.setdiff1d(ids, have).tolist(),
-        extra_scenarios=np.setdiff1d(have, ids).tolist(),
-        missing_tracks=[[str(truth.scenario_ids[r]), str(truth.track_ids[r])]
-                        for r in lost.tolist()],
-        no_ground_truth=np.setdiff1d(both, truth.scenarios()).tolist())
+        store_scenarios=len(have), tracks=tracks, missing_scenarios=missing_scenarios,
+        extra_scenarios=extra_scenarios, missing_tracks=lost,
+        no_ground_truth=np.setdiff1d(both, np.concatenate(loaded) if loaded else both).tolist())
     if not coverage.complete and not allow_partial:
-        raise CoverageError(f"{source} does not cover {Path(root) / split}: "
-                            + "; ".join(coverage.problems())
-                            + " (--allow-partial scores the scenarios both hold and lists the "
-                              "rest)")
-    # the whole store: score_store reads only the rows it matches (and lists the others)
-    result = score_store(store, truth, protocol=protocol, allow_missing=allow_partial, **options)
+        raise CoverageError(_coverage_message(source, root, split, coverage))
+    result = merge_scores(parts, extra_scenarios=tail)
     result["coverage"] = coverage.to_dict()
     result["ground_truth_failures"] = failures
     return result
+
+
+def _coverage_message(source: str, root: str | Path, split: str, coverage: Coverage) -> str:
+    return (f"{source} does not cover {Path(root) / split}: " + "; ".join(coverage.problems())
+            + " (--allow-partial scores the scenarios both hold and lists the rest)")
 
 
 def score_summary(result: Mapping[str, Any]) -> str:
@@ -627,5 +728,6 @@ def score_summary(result: Mapping[str, Any]) -> str:
 
 
 __all__ = ["DIFFICULTY_EDGES", "GROUPS", "PROB_SUM_TOLERANCE", "PROTOCOLS", "Coverage",
-           "CoverageError", "check_probabilities", "default_protocol", "score_split",
+           "CoverageError", "check_probabilities", "default_protocol", "merge_scores",
+           "score_split",
            "score_store", "score_summary", "split_scenarios"]

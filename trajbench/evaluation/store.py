@@ -17,11 +17,14 @@ stable, so building a store from rows in any scenario order gives the same store
 
 **On disk** (`write` / `read`): one Parquet file (pyarrow, no pickle) with columns
 ``scenario_id`` (string), ``track_id`` (string), ``category`` (int8), ``trajs``
-(fixed-size list of K*T*2 float64) and ``probs`` (fixed-size list of K float64); the schema
-metadata key ``trajbench`` holds JSON ``{"format", "version", "K", "T", "provenance"}``. Reading
-the trajectories back is one reshape of the Arrow buffer, so the arrays of a freshly read store
-are read-only views (copy before writing into them). Writes are atomic: a temporary file in the
-same folder, fsync, rename.
+(fixed-size list of K*T*2 float32 or float64, the file's ``coordinates``) and ``probs``
+(fixed-size list of K float64); the file's key-value metadata ``trajbench`` holds JSON
+``{"format", "version", "K", "T", "coordinates", "provenance"}``. Version 2 files are sorted by
+scenario and written in row groups of whole scenarios, so that they can be written and read in
+chunks (`trajbench.evaluation.store_files`: `StoreWriter`, `StoreReader`, the precision
+choice); version 1 files (float64) still read. Reading float64 trajectories back is one reshape
+of the Arrow buffer (read-only views: copy before writing into them); float32 ones are upcast
+exactly. Writes are atomic: a temporary file in the same folder, fsync, rename.
 
 Non-finite trajectories are allowed (a broken predictor's output must be scoreable: the metric
 core counts such modes as infinitely bad); non-finite or negative probabilities are not (the
@@ -38,20 +41,24 @@ import json
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 import torch
 
-from trajbench.io import durable_replace, temp_path
 from trajbench.scene import TrackCategory
 
+if TYPE_CHECKING:
+    from trajbench.evaluation.store_files import MemoryCursor
+
 FORMAT = "trajbench-predictions"
-VERSION = 1
+VERSION = 2
 METADATA_KEY = b"trajbench"
 ONLY = ("all", "scored", "focal")
+#: precision of the trajectories a store file is written in unless told otherwise
+#: (`trajbench.evaluation.store_files` says why)
+DEFAULT_COORDINATES = "float32"
 
 ArrayLike = np.ndarray | torch.Tensor
 
@@ -397,110 +404,108 @@ class PredictionStore(TrackRows):
 
     # --- disk ------------------------------------------------------------------------------
 
-    def to_arrow(self) -> pa.Table:
-        """The store as an Arrow table with the ``trajbench`` schema metadata."""
-        r, k, t, _ = self.trajs.shape
-        flat = pa.array(np.ascontiguousarray(self.trajs).reshape(-1), type=pa.float64())
-        pflat = pa.array(np.ascontiguousarray(self.probs).reshape(-1), type=pa.float64())
+    def to_arrow(self, coordinates: str = DEFAULT_COORDINATES) -> pa.Table:
+        """The store as an Arrow table with the ``trajbench`` schema metadata (version 2)."""
+        k, t = self.num_modes, self.num_steps
         meta = {"format": FORMAT, "version": VERSION, "K": k, "T": t,
-                "provenance": self.provenance.to_dict()}
-        table = pa.table({
-            "scenario_id": pa.array(self.scenario_ids.tolist(), type=pa.string()),
-            "track_id": pa.array(self.track_ids.tolist(), type=pa.string()),
-            "category": pa.array(self.categories, type=pa.int8()),
-            "trajs": pa.FixedSizeListArray.from_arrays(flat, k * t * 2),
-            "probs": pa.FixedSizeListArray.from_arrays(pflat, k),
-        })
-        return table.replace_schema_metadata({METADATA_KEY: json.dumps(meta).encode()})
+                "coordinates": coordinates, "provenance": self.provenance.to_dict()}
+        return store_table(self, coordinates).replace_schema_metadata(
+            {METADATA_KEY: json.dumps(meta).encode()})
 
-    def write(self, path: str | Path) -> Path:
-        """Write atomically to `path` (``.parquet``); returns the path."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = temp_path(path)
-        try:
-            pq.write_table(self.to_arrow(), tmp, compression="zstd")
-            durable_replace(tmp, path)
-        finally:
-            tmp.unlink(missing_ok=True)
-        return path
+    def write(self, path: str | Path, coordinates: str = DEFAULT_COORDINATES) -> Path:
+        """Write atomically to `path` (``.parquet``), trajectories in `coordinates` (``float32``
+        or ``float64``, `trajbench.evaluation.store_files`); returns the path."""
+        from trajbench.evaluation.store_files import StoreWriter
+
+        with StoreWriter(path, self.provenance, self.num_modes, self.num_steps,
+                         coordinates) as writer:
+            writer.append(self)
+        return Path(path)
 
     @classmethod
     def read(cls, path: str | Path, non_finite_probs: str = "raise") -> PredictionStore:
-        """Read a store written by `write`; `StoreError` (naming `path`) for anything else.
+        """Read a whole store file; `StoreError` (naming `path`) for anything else.
 
         `non_finite_probs`: ``"raise"`` (a row with non-finite probabilities is an error naming
         its scenario and track) or ``"broken"`` (such rows are read as broken rows: NaN
         trajectories, zero probabilities; their number is ``provenance.extra
-        ["non_finite_probs_rows"]``).
+        ["non_finite_probs_rows"]``). `trajbench.evaluation.store_files.StoreReader` reads a
+        file in scenario chunks instead.
         """
-        if non_finite_probs not in ("raise", "broken"):
-            raise ValueError(f"non_finite_probs must be 'raise' or 'broken', got "
-                             f"{non_finite_probs!r}")
-        path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"{path}: prediction store not found (give a store file or "
-                                    "the --out folder of an eval)")
-        try:
-            table = pq.read_table(path)
-        except (pa.ArrowException, OSError) as exc:
-            if isinstance(exc, FileNotFoundError):
-                raise FileNotFoundError(f"{path}: prediction store not found") from None
-            raise StoreError(f"{path}: not a readable Parquet file ({exc})") from exc
-        raw = (table.schema.metadata or {}).get(METADATA_KEY)
-        if raw is None:
-            raise StoreError(f"{path}: not a trajbench prediction store (no 'trajbench' schema "
-                             f"metadata)")
-        try:
-            meta = json.loads(raw)
-        except json.JSONDecodeError as exc:
-            raise StoreError(f"{path}: corrupt 'trajbench' schema metadata ({exc})") from exc
-        if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-            raise StoreError(f"{path}: not a trajbench prediction store (format "
-                             f"{meta.get('format') if isinstance(meta, dict) else meta!r})")
-        if meta.get("version") != VERSION:
-            raise StoreError(f"{path}: prediction-store format version {meta.get('version')!r}; "
-                             f"this trajbench reads version {VERSION}")
-        try:
-            return cls._from_table(table, meta, non_finite_probs == "broken")
-        except (KeyError, ValueError, TypeError, pa.ArrowException) as exc:
-            raise StoreError(f"{path}: corrupt prediction store ({exc})") from exc
+        from trajbench.evaluation.store_files import StoreReader
 
-    @classmethod
-    def _from_table(cls, table: pa.Table, meta: Mapping[str, Any],
-                    broken_probs: bool = False) -> PredictionStore:
-        k, t = int(meta["K"]), int(meta["T"])
-        r = table.num_rows
-        trajs = _fixed_list_values(table.column("trajs"), k * t * 2).reshape(r, k, t, 2)
-        probs = _fixed_list_values(table.column("probs"), k).reshape(r, k)
-        provenance = Provenance.from_dict(meta["provenance"])
-        bad = ~np.isfinite(probs).all(1) if broken_probs else np.zeros(r, dtype=bool)
-        if bad.any():  # copies: the arrays read are read-only views of the Arrow buffers
-            trajs, probs = trajs.copy(), probs.copy()
-            trajs[bad], probs[bad] = np.nan, 0.0
-            provenance = Provenance(**{**provenance.to_dict(), "extra": {
-                **provenance.extra, "non_finite_probs_rows": int(bad.sum())}})
-        return cls(
-            _string_values(table.column("scenario_id")),
-            _string_values(table.column("track_id")),
-            table.column("category").to_numpy().astype(np.int8, copy=False),
-            trajs,
-            probs,
-            provenance,
-        )
+        return StoreReader(path, non_finite_probs).read_all()
+
+    def cursor(self) -> MemoryCursor:
+        """A forward walk over the rows in scenario order (as `StoreReader.cursor` on a file)."""
+        from trajbench.evaluation.store_files import MemoryCursor
+
+        return MemoryCursor(self)
 
 
-def _fixed_list_values(column: pa.ChunkedArray, width: int) -> np.ndarray:
-    """The float64 values of a fixed-size list column as one flat array (no per-row loop)."""
+def arrow_schema(num_modes: int, num_steps: int, coordinates: str) -> pa.Schema:
+    """The columns of a store file whose trajectories are `coordinates` (float32 / float64)."""
+    coord = {"float32": pa.float32(), "float64": pa.float64()}[coordinates]
+    return pa.schema([("scenario_id", pa.string()), ("track_id", pa.string()),
+                      ("category", pa.int8()),
+                      ("trajs", pa.list_(coord, num_modes * num_steps * 2)),
+                      ("probs", pa.list_(pa.float64(), num_modes))])
+
+
+def store_table(store: PredictionStore, coordinates: str) -> pa.Table:
+    """`store`'s rows as an Arrow table of `arrow_schema` (no metadata)."""
+    k, t = store.num_modes, store.num_steps
+    dtype = np.float32 if coordinates == "float32" else np.float64
+    schema = arrow_schema(k, t, coordinates)
+    flat = pa.array(np.ascontiguousarray(store.trajs, dtype=dtype).reshape(-1),
+                    type=schema.field("trajs").type.value_type)
+    pflat = pa.array(np.ascontiguousarray(store.probs).reshape(-1), type=pa.float64())
+    return pa.table({
+        "scenario_id": pa.array(store.scenario_ids.tolist(), type=pa.string()),
+        "track_id": pa.array(store.track_ids.tolist(), type=pa.string()),
+        "category": pa.array(store.categories, type=pa.int8()),
+        "trajs": pa.FixedSizeListArray.from_arrays(flat, k * t * 2),
+        "probs": pa.FixedSizeListArray.from_arrays(pflat, k),
+    }, schema=schema)
+
+
+def store_from_table(table: pa.Table, meta: Mapping[str, Any], provenance: Provenance,
+                     broken_probs: bool = False) -> PredictionStore:
+    """The `PredictionStore` of a store file's rows (`table`) and its parsed metadata."""
+    k, t = int(meta["K"]), int(meta["T"])
+    r = table.num_rows
+    trajs = _fixed_list_values(table.column("trajs"), k * t * 2,
+                               str(meta.get("coordinates", "float64"))).reshape(r, k, t, 2)
+    probs = _fixed_list_values(table.column("probs"), k, "float64").reshape(r, k)
+    bad = ~np.isfinite(probs).all(1) if broken_probs else np.zeros(r, dtype=bool)
+    if bad.any():  # copies: the arrays read may be read-only views of the Arrow buffers
+        trajs, probs = trajs.copy(), probs.copy()
+        trajs[bad], probs[bad] = np.nan, 0.0
+        provenance = Provenance(**{**provenance.to_dict(), "extra": {
+            **provenance.extra, "non_finite_probs_rows": int(bad.sum())}})
+    return PredictionStore(
+        _string_values(table.column("scenario_id")),
+        _string_values(table.column("track_id")),
+        table.column("category").to_numpy().astype(np.int8, copy=False),
+        trajs,
+        probs,
+        provenance,
+    )
+
+
+def _fixed_list_values(column: pa.ChunkedArray, width: int, dtype: str) -> np.ndarray:
+    """The values of a fixed-size list column of `dtype` (``float32`` / ``float64``) as one flat
+    float64 array (no per-row loop; float64 zero-copy, float32 upcast exactly)."""
     arr = column.combine_chunks() if column.num_chunks != 1 else column.chunk(0)
     if not pa.types.is_fixed_size_list(arr.type) or arr.type.list_size != width:
         raise ValueError(f"column {arr.type} is not a fixed-size list of {width}")
     if arr.null_count or arr.flatten().null_count:
         raise ValueError("null values in a list column")
     values = arr.flatten()
-    if not pa.types.is_float64(values.type):
-        raise ValueError(f"list values are {values.type}, expected double")
-    return values.to_numpy(zero_copy_only=True)
+    want = pa.float32() if dtype == "float32" else pa.float64()
+    if values.type != want:
+        raise ValueError(f"list values are {values.type}, expected {want}")
+    return values.to_numpy(zero_copy_only=True).astype(np.float64, copy=False)
 
 
 def _string_values(column: pa.ChunkedArray) -> np.ndarray:
@@ -522,6 +527,7 @@ def scenario_slots(scenario_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np
 
 
 __all__ = [
+    "DEFAULT_COORDINATES",
     "FORMAT",
     "VERSION",
     "PaddedScenes",
@@ -529,10 +535,13 @@ __all__ = [
     "Provenance",
     "StoreError",
     "TrackRows",
+    "arrow_schema",
     "canonical_order",
     "match_pairs",
     "match_rows",
     "pair_codes",
     "row_keys",
     "scenario_slots",
+    "store_from_table",
+    "store_table",
 ]

@@ -27,15 +27,19 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from tqdm.auto import tqdm
 
 from trajbench.evaluation.store import PredictionStore
+from trajbench.evaluation.store_files import CHUNK_SCENARIOS, StoreReader, open_store
 from trajbench.submission.av1 import dgfnet_prob_edit, read_av1, write_av1
-from trajbench.submission.av2 import break_ties, read_av2, write_av2
+from trajbench.submission.av2 import Av2SubmissionWriter, break_ties, read_av2, tie_notes, write_av2
 from trajbench.submission.check import (
     FORMATS,
     HORIZON,
     NUM_MODES,
     SubmissionPlan,
+    collect_plan,
+    own_probability_notes,
     plan_submission,
 )
 from trajbench.submission.expected import (
@@ -43,7 +47,7 @@ from trajbench.submission.expected import (
     dataset_scenarios,
     expected_tracks,
 )
-from trajbench.submission.problems import MAX_SHOWN, Problem, SubmissionError
+from trajbench.submission.problems import MAX_SHOWN, Problem, SubmissionError, raise_if_any
 from trajbench.submission.to_store import (
     submission_format,
     submission_scenarios,
@@ -71,7 +75,7 @@ class SubmissionReport:
 
 
 def write_submission(
-    store: PredictionStore,
+    store: PredictionStore | StoreReader,
     out: str | Path,
     fmt: str = "av2",
     multi_world: bool = False,
@@ -83,8 +87,15 @@ def write_submission(
     max_shown: int = MAX_SHOWN,
     source: str = "prediction store",
     renormalize: bool = False,
+    chunk_scenarios: int = CHUNK_SCENARIOS,
+    progress: bool = False,
 ) -> SubmissionReport:
-    """Validate `store` and write its submission to `out` (see the module docstring).
+    """Validate `store` (in memory or a `StoreReader`) and write its submission to `out` (see
+    the module docstring), `chunk_scenarios` scenarios at a time: each chunk is planned
+    (`collect_plan`) and, for av2, appended to the file at once (`Av2SubmissionWriter`), so
+    memory does not grow with the split; av1 keeps the submitted focal rows only and writes the
+    h5 at the end. Every problem of every chunk is collected; if there is any, nothing is
+    written and one `SubmissionError` lists them.
 
     Args:
         expected: the split's scored tracks (`expected_tracks`); without it the store's own
@@ -92,6 +103,7 @@ def write_submission(
         tie_break: av2 only, break tied world probabilities (`submission.av2`).
         prob_edit: av1 only, apply `dgfnet_prob_edit` to every focal probability vector.
         renormalize: divide every submitted probability vector by its sum (before `prob_edit`).
+        progress: a progress bar over the scenarios.
     """
     if tie_break and fmt != "av2":
         raise ValueError("tie_break applies to av2 submissions only")
@@ -100,20 +112,70 @@ def write_submission(
     if fmt in FORMATS and submission_format(out) != fmt:
         raise ValueError(f"{out}: an {fmt} submission must be named "
                          f"{'*.h5' if fmt == 'av1' else '*.parquet'} (the readers go by suffix)")
-    plan = plan_submission(store, fmt, multi_world, expected, num_modes=num_modes,
-                           source=source, max_shown=max_shown, renormalize=renormalize)
-    renorm_notes: list[str] = []
-    if renormalize:
-        store, changed = _renormalized(store, plan.prob_rows)
-        renorm_notes.append(f"--renormalize: probabilities divided by their sum ({changed} "
-                            f"vector(s) did not sum to 1)")
-    if fmt == "av2":
-        notes = write_av2(store, plan, out, tie_break)
+    if multi_world and fmt != "av2":
+        raise ValueError("multi-world submissions exist for av2 only")
+    src = open_store(store)
+    have = src.scenarios()
+    problems: list[Problem] = []
+    if expected is not None:
+        problems += [Problem(sid, expected.focal[sid], "scenario has no prediction")
+                     for sid in sorted(set(expected.tracks) - set(have.tolist()))]
+    writer = Av2SubmissionWriter(out, tie_break) if fmt == "av2" else None
+    kept: list[PredictionStore] = []  # av1: the submitted focal rows
+    rows = scenarios = replaced = changed = 0
+    cursor = src.cursor()
+    try:
+        with tqdm(total=len(have), desc="submit", unit="scene", disable=not progress) as bar:
+            while (chunk := cursor.next_chunk(chunk_scenarios)) is not None:
+                ids = chunk.scenarios().tolist()
+                bar.update(len(ids))
+                plan = collect_plan(chunk, fmt, multi_world, _restricted(expected, ids),
+                                    problems, num_modes, renormalize=renormalize)
+                if problems:
+                    continue  # refused below; the rest is still checked
+                if renormalize:
+                    chunk, n = _renormalized(chunk, plan.prob_rows)
+                    changed += n
+                rows += len(plan.rows)
+                scenarios += len(np.unique(chunk.scenario_ids[plan.rows]))
+                replaced += plan.own_probs_replaced
+                if writer is not None:
+                    writer.append(chunk, plan)
+                else:
+                    kept.append(_submitted(chunk, plan))
+        if not rows and not problems:
+            problems.append(Problem("*", "*", "nothing to submit (no FOCAL rows)"))
+        raise_if_any(source, problems, max_shown)
+    except BaseException:
+        if writer is not None:
+            writer.abort()
+        raise
+    notes = [f"--renormalize: probabilities divided by their sum ({changed} vector(s) did not "
+             f"sum to 1)"] if renormalize else []
+    notes += own_probability_notes(replaced, rows)
+    if writer is not None:
+        writer.close()
+        notes += tie_notes(writer.ties, multi_world, tie_break)
     else:
-        notes = write_av1(store, plan, out, prob_edit)
-    scenarios = len(set(store.scenario_ids[plan.rows].tolist()))
-    return SubmissionReport(Path(out), fmt, multi_world, scenarios, len(plan.rows),
-                            store.num_modes, renorm_notes + notes)
+        focal = PredictionStore.concat(kept)
+        plan = SubmissionPlan(fmt, False, np.arange(len(focal)), np.arange(len(focal)))
+        notes += write_av1(focal, plan, out, prob_edit)
+    return SubmissionReport(Path(out), fmt, multi_world, scenarios, rows, src.num_modes, notes)
+
+
+def _restricted(expected: ExpectedTracks | None, scenario_ids: list[str]) -> (
+        ExpectedTracks | None):
+    """`expected` cut to the given scenarios (those of the split among them)."""
+    if expected is None:
+        return None
+    return ExpectedTracks(expected.dataset, expected.split,
+                          {s: expected.tracks[s] for s in scenario_ids if s in expected.tracks},
+                          {s: expected.focal[s] for s in scenario_ids if s in expected.focal})
+
+
+def _submitted(store: PredictionStore, plan: SubmissionPlan) -> PredictionStore:
+    """The single-agent rows of `plan` (each carries its own probabilities)."""
+    return store.take(plan.rows)
 
 
 def _renormalized(store: PredictionStore, rows: np.ndarray) -> tuple[PredictionStore, int]:

@@ -1,8 +1,14 @@
-"""AV2 challenge parquet, written and read through av2's own `ChallengeSubmission`.
+"""AV2 challenge parquet, checked by av2's own `ChallengeSubmission` and written in its layout.
 
 The file (av2 0.3.6, ``av2.datasets.motion_forecasting.eval.submission``) has one row per
 (scenario, track, world) with ``scenario_id``, ``track_id``, ``probability`` and the 60 city-frame
 ``predicted_trajectory_x`` / ``_y``; the probability vector is per scenario, shared by its tracks.
+
+`Av2SubmissionWriter` writes it chunk by chunk (memory bounded by a chunk, whatever the split):
+each chunk's predictions go through ``ChallengeSubmission(predictions=...)`` (av2's checks) and
+are appended as a Parquet row group with the columns, types and row order that av2's own
+``to_parquet`` writes (strings, float64 probability, float64 lists; scenario, then track, then
+world, in the order given); av2's ``from_parquet`` reads the result (tested against av2's writer).
 
 * Single-agent: the focal track only, with its own 6 probabilities. With one track per scenario
   the file is also what the pre-0.3 (per-track probability) writer produces.
@@ -19,7 +25,6 @@ descending order) and renormalises, which keeps the order and changes scores by 
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
@@ -32,7 +37,7 @@ from av2.datasets.motion_forecasting.eval.submission import (
 )
 
 from trajbench.evaluation.store import PredictionStore
-from trajbench.io import durable_replace, temp_path
+from trajbench.io import AtomicParquetWriter
 from trajbench.submission.check import HORIZON, SubmissionPlan
 from trajbench.submission.problems import Problem, raise_if_any
 
@@ -73,27 +78,85 @@ def challenge_predictions(store: PredictionStore, plan: SubmissionPlan,
     return preds, ties
 
 
+#: the columns of av2's ``ChallengeSubmission.to_parquet`` (pandas via pyarrow), in its types
+AV2_SCHEMA = pa.schema([("scenario_id", pa.large_string()), ("track_id", pa.large_string()),
+                        ("probability", pa.float64()),
+                        ("predicted_trajectory_x", pa.list_(pa.float64())),
+                        ("predicted_trajectory_y", pa.list_(pa.float64()))])
+
+
+def _submission_table(preds: Predictions) -> pa.Table:
+    """The rows of `preds` in av2's ``to_parquet`` order (scenario, track, world)."""
+    sids: list[str] = []
+    tids: list[str] = []
+    probs: list[np.ndarray] = []
+    xy: list[np.ndarray] = []
+    for sid, (p, tracks) in preds.items():
+        for tid, trajs in tracks.items():
+            sids += [sid] * len(trajs)
+            tids += [tid] * len(trajs)
+            probs.append(np.asarray(p, dtype=np.float64))
+            xy.append(np.asarray(trajs, dtype=np.float64))
+    if not xy:
+        return AV2_SCHEMA.empty_table()
+    coords = np.concatenate(xy)  # [rows, 60, 2]
+    steps = coords.shape[1]
+    offsets = pa.array(np.arange(0, len(coords) * steps + 1, steps, dtype=np.int32))
+
+    def lists(values: np.ndarray) -> pa.ListArray:
+        return pa.ListArray.from_arrays(offsets, pa.array(np.ascontiguousarray(values).reshape(-1)))
+
+    return pa.table([pa.array(sids, pa.large_string()), pa.array(tids, pa.large_string()),
+                     pa.array(np.concatenate(probs)), lists(coords[..., 0]),
+                     lists(coords[..., 1])], schema=AV2_SCHEMA)
+
+
+class Av2SubmissionWriter:
+    """Writes an AV2 challenge parquet chunk by chunk (module docstring), atomically: `append`
+    each chunk's store and plan, then `close` (or `abort`, which leaves any old file alone)."""
+
+    def __init__(self, out: str | Path, tie_break: bool = False) -> None:
+        self.path = Path(out)
+        self.tie_break = tie_break
+        self.ties = 0
+        self._file = AtomicParquetWriter(self.path, AV2_SCHEMA)
+
+    def append(self, store: PredictionStore, plan: SubmissionPlan) -> None:
+        preds, ties = challenge_predictions(store, plan, self.tie_break)
+        ChallengeSubmission(predictions=preds)  # av2's own checks, once more
+        self.ties += ties
+        table = _submission_table(preds)
+        if len(table):
+            self._file.write_table(table)
+
+    def close(self) -> Path:
+        return self._file.close()
+
+    def abort(self) -> None:
+        self._file.abort()
+
+
+def tie_notes(ties: int, multi_world: bool, tie_break: bool) -> list[str]:
+    """The note on tied world probabilities (multi-world only: single-agent rows are alone)."""
+    if not ties or not multi_world:
+        return []
+    how = ("broken by +1e-9 offsets" if tie_break else
+           "av2's from_parquet may pair such worlds differently across tracks; pass "
+           "--break-ties to avoid it")
+    return [f"{ties} scenario(s) have tied world probabilities ({how})"]
+
+
 def write_av2(store: PredictionStore, plan: SubmissionPlan, out: str | Path,
               tie_break: bool = False) -> list[str]:
     """Write the plan's rows as an AV2 challenge parquet at `out` (atomic); returns notes."""
-    preds, ties = challenge_predictions(store, plan, tie_break)
-    submission = ChallengeSubmission(predictions=preds)  # av2's own checks, once more
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = temp_path(out)
+    writer = Av2SubmissionWriter(out, tie_break)
     try:
-        submission.to_parquet(tmp)
-        durable_replace(tmp, out)
-    finally:
-        if tmp.exists():
-            os.unlink(tmp)
-    notes = list(plan.notes)
-    if ties and plan.multi_world:
-        how = ("broken by +1e-9 offsets" if tie_break else
-               "av2's from_parquet may pair such worlds differently across tracks; pass "
-               "--break-ties to avoid it")
-        notes.append(f"{ties} scenario(s) have tied world probabilities ({how})")
-    return notes
+        writer.append(store, plan)
+    except BaseException:
+        writer.abort()
+        raise
+    writer.close()
+    return list(plan.notes) + tie_notes(writer.ties, plan.multi_world, tie_break)
 
 
 def read_av2(path: str | Path) -> Predictions:

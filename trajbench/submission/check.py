@@ -41,13 +41,15 @@ NUM_MODES = 6
 class SubmissionPlan:
     """Store rows of a submission: ``rows [N]`` (grouped by scenario, store order) and
     ``prob_rows [N]``, the row whose probabilities each carries (itself, or its scenario's focal
-    row for multi-world); ``notes`` are warnings that do not block the submission."""
+    row for multi-world); ``notes`` are warnings that do not block the submission;
+    ``own_probs_replaced``: multi-world rows whose own probabilities differed from the focal's."""
 
     fmt: str
     multi_world: bool
     rows: np.ndarray
     prob_rows: np.ndarray
     notes: list[str] = field(default_factory=list)
+    own_probs_replaced: int = 0
 
 
 def _first_bad(traj: np.ndarray) -> str:
@@ -120,7 +122,8 @@ def _check_rows(store: PredictionStore, fmt: str, rows: np.ndarray, num_modes: i
         if t != horizon:
             problems.append(Problem(sids[r], tids[r], f"{t} future steps, the {fmt} challenge "
                                                       f"scores {horizon}"))
-    finite = np.isfinite(store.trajs[rows]).reshape(len(rows), -1).all(1)
+    finite = (np.isfinite(store.trajs[rows]).reshape(len(rows), -1).all(1) if len(rows)
+              else np.ones(0, dtype=bool))
     for r in rows[~finite].tolist():
         problems.append(Problem(sids[r], tids[r], _first_bad(store.trajs[r])))
     if fmt == "av1":
@@ -161,23 +164,47 @@ def plan_submission(
     """The rows of `store` to submit; `SubmissionError` listing every problem (module docs).
 
     `renormalize`: accept probabilities of any positive sum (the writer normalises them)."""
+    problems: list[Problem] = []
+    plan = collect_plan(store, fmt, multi_world, expected, problems, num_modes, horizon,
+                        renormalize)
+    if not len(plan.rows) and not problems:
+        problems.append(Problem("*", "*", "nothing to submit (no FOCAL rows)"))
+    raise_if_any(source, problems, max_shown)
+    return plan
+
+
+def collect_plan(
+    store: PredictionStore,
+    fmt: str,
+    multi_world: bool,
+    expected: ExpectedTracks | None,
+    problems: list[Problem],
+    num_modes: int = NUM_MODES,
+    horizon: int | None = None,
+    renormalize: bool = False,
+) -> SubmissionPlan:
+    """`plan_submission` that appends its problems to `problems` instead of raising (one chunk
+    of a store at a time: `trajbench.submission.write_submission`)."""
     if fmt not in FORMATS:
         raise ValueError(f"format must be one of {FORMATS}, got {fmt!r}")
     if multi_world and fmt != "av2":
         raise ValueError("multi-world submissions exist for av2 only")
-    problems: list[Problem] = []
     rows_l, prob_l = _select(store, multi_world, expected, problems)
     rows, prob_rows = np.asarray(rows_l, np.int64), np.asarray(prob_l, np.int64)
-    if not len(rows) and not problems:
-        problems.append(Problem("*", "*", "nothing to submit (no FOCAL rows)"))
     _check_rows(store, fmt, rows, num_modes, horizon or HORIZON[fmt], problems)
     _check_probs(store, prob_rows, multi_world, problems, renormalize)
-    raise_if_any(source, problems, max_shown)
-    notes = []
-    if multi_world:
+    differ = 0
+    if multi_world and len(rows) and not problems:
         own = store.probs[rows]
         differ = int((~np.isclose(own, store.probs[prob_rows]).all(1)).sum())
-        if differ:
-            notes.append(f"{differ} of {len(rows)} scored tracks had their own probabilities; "
-                         f"they carry their scenario's focal-track probabilities")
-    return SubmissionPlan(fmt, multi_world, rows, prob_rows, notes)
+    return SubmissionPlan(fmt, multi_world, rows, prob_rows, own_probability_notes(differ,
+                                                                                   len(rows)),
+                          differ)
+
+
+def own_probability_notes(differ: int, rows: int) -> list[str]:
+    """The multi-world note on scored tracks whose own probabilities were replaced."""
+    if not differ:
+        return []
+    return [f"{differ} of {rows} scored tracks had their own probabilities; they carry their "
+            f"scenario's focal-track probabilities"]
