@@ -375,3 +375,62 @@ def test_streamed_refusal_lists_problems_of_every_chunk(base, av2_val_expected, 
     text = str(info.value)
     assert "3 problem" in text and text.count("scenario has no prediction") == 2
     assert "non-finite coordinates" in text and not out.exists()
+
+
+def test_chunked_reading_of_sorted_and_unsorted_files_scores_alike(av2_root, av2_val_gt,
+                                                                   av2_val_expected, noisy,
+                                                                   tmp_path, monkeypatch):
+    """A trajbench file (sorted, read 3 scenarios at a time in batches of 50 rows) and av2's own
+    writer's file of the same predictions in another scenario order (read whole, sorted) give
+    the same local score, equal to the store's."""
+    import trajbench.submission.av2_chunks as av2_chunks
+    from trajbench.submission.av2 import challenge_predictions
+    from trajbench.submission.check import plan_submission
+    from trajbench.submission.local import score_submission
+    from trajbench.submission.to_store import submission_store_file
+
+    monkeypatch.setattr(av2_chunks, "READ_ROWS", 50)
+    store = noisy(av2_val_gt, seed=4)
+    ours = tmp_path / "ours.parquet"
+    write_submission(store, ours, "av2", multi_world=True, expected=av2_val_expected)
+    plan = plan_submission(store, "av2", True, av2_val_expected)
+    preds, _ = challenge_predictions(store, plan)
+    shuffled = dict(reversed(list(preds.items())))  # scenarios in descending order
+    theirs = tmp_path / "theirs.parquet"
+    ChallengeSubmission(predictions=shuffled).to_parquet(theirs)
+    want = score_store(store, av2_val_gt, protocol="av2_multi")["metrics"]
+    for path in (ours, theirs):
+        got = score_submission(path, "av2", av2_root, "val", progress=False)
+        assert got["protocol"] == "av2_multi" and got["metrics"] == pytest.approx(want,
+                                                                                  abs=1e-12)
+    known = set(av2_val_expected.tracks)
+    a, tracks, several = submission_store_file(ours, "av2", "val", tmp_path / "a.parquet",
+                                               Av2Adapter(), av2_root, known, False, 3)
+    b, _, _ = submission_store_file(theirs, "av2", "val", tmp_path / "b.parquet", Av2Adapter(),
+                                    av2_root, known, False, 1000)
+    sa, sb = PredictionStore.read(a), PredictionStore.read(b)
+    assert several and tracks == len(plan.rows) == len(sa)
+    assert sa.keys().tolist() == sb.keys().tolist()
+    assert sa.trajs.tobytes() == sb.trajs.tobytes() and sa.probs.tobytes() == sb.probs.tobytes()
+
+
+def test_chunked_reading_names_a_bad_track(av2_val_gt, av2_val_expected, noisy, tmp_path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from trajbench.submission.av2_chunks import av2_chunks
+
+    store = noisy(av2_val_gt, seed=5)
+    out = tmp_path / "multi.parquet"
+    write_submission(store, out, "av2", multi_world=True, expected=av2_val_expected)
+    table = pq.read_table(out)
+    sids, tids = table.column("scenario_id").to_pylist(), table.column("track_id").to_pylist()
+    r = next(i for i in range(6, len(sids)) if sids[i] == sids[i - 6] and tids[i] != tids[i - 6])
+    probs = table.column("probability").to_numpy().copy()
+    probs[r] += 0.01  # a world of a scenario's second track
+    bad = tmp_path / "bad.parquet"
+    pq.write_table(table.set_column(2, "probability", pa.array(probs)), bad)
+    sid, tid = sids[r], tids[r]
+    with pytest.raises(SubmissionError, match=rf"scenario {sid}, track {tid}: probabilities "
+                                              rf".* differ from the scenario's"):
+        list(av2_chunks(bad, 4))

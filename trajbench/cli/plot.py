@@ -24,7 +24,7 @@ example:
 
 
 def cmd_plot_scene(args: argparse.Namespace) -> int:
-    from trajbench.evaluation.store import PredictionStore
+    from trajbench.evaluation.store_files import StoreReader
     from trajbench.plots import load_scenario, oracle_store, plot_scene
     from trajbench.plots.scene import ScenarioNotFoundError
     from trajbench.registry import build_adapter
@@ -32,12 +32,16 @@ def cmd_plot_scene(args: argparse.Namespace) -> int:
     stores, labels = [], []
     for given in args.predictions:
         path = store_path(given)
-        store = PredictionStore.read(path)
-        if not (store.scenario_ids == args.scenario).any():
+        reader = StoreReader(path)  # only the scenario's rows are kept, chunk by chunk
+        found = [c.select(scenario_ids=[args.scenario]) for c in reader.chunks()
+                 if args.scenario in c.scenarios()]
+        if not found:
+            ids = reader.scenarios()
             raise ScenarioNotFoundError(
                 f"{path}: scenario {args.scenario!r} is not in this prediction store "
-                f"({store.provenance.predictor}, {len(store.scenarios())} scenarios, e.g. "
-                f"{store.scenarios()[:3].tolist()})")
+                f"({reader.provenance.predictor}, {len(ids)} scenarios, e.g. "
+                f"{ids[:3].tolist()})")
+        store = found[0]
         stores.append(store)
         labels.append(store.provenance.predictor)
     if args.labels:

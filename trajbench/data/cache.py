@@ -69,6 +69,7 @@ import json
 import math
 import threading
 import warnings
+from collections import OrderedDict
 from pathlib import Path
 from typing import Any
 
@@ -83,6 +84,10 @@ FORMAT = "trajbench-cache/2"
 #: zstd compression level of the scene frames and the metadata
 ZSTD_LEVEL = 3
 CODEC = f"zstd-{ZSTD_LEVEL}"
+#: shard readers a `FeatureCache` keeps open (least recently used closed first): bounds the
+#: memory maps and metadata held while a split of any size is read, and is wide enough that a
+#: shuffled epoch over 4,096 scenes (32 shards of 128) never reopens a shard
+OPEN_SHARDS = 32
 #: modules whose source defines the cached bytes (part of the cache version)
 VERSIONED_MODULES = (
     "trajbench/scene.py",
@@ -445,20 +450,26 @@ class FeatureCache:
         self._shards = [s for s in self.index["shards"] if s["scenes"] > 0]
         counts = np.array([s["scenes"] for s in self._shards], dtype=np.int64)
         self._starts = np.concatenate([[0], np.cumsum(counts)])
-        self._readers: dict[int, ShardReader] = {}
+        # open shards, least recently used first: a few at a time, so that a split of any size
+        # is read in bounded memory (each reader holds a memory map and its scenes' metadata)
+        self._readers: OrderedDict[int, ShardReader] = OrderedDict()
 
     def __len__(self) -> int:
         return int(self._starts[-1])
 
     def _reader(self, shard: int) -> ShardReader:
-        if shard not in self._readers:
-            info = self._shards[shard]
-            reader = ShardReader(self.path / info["file"])
-            if len(reader) != info["scenes"]:
-                raise ValueError(f"{reader.path}: holds {len(reader)} scenes, index.json says "
-                                 f"{info['scenes']}; the cache is stale (re-run preprocess)")
-            self._readers[shard] = reader
-        return self._readers[shard]
+        if shard in self._readers:
+            self._readers.move_to_end(shard)
+            return self._readers[shard]
+        info = self._shards[shard]
+        reader = ShardReader(self.path / info["file"])
+        if len(reader) != info["scenes"]:
+            raise ValueError(f"{reader.path}: holds {len(reader)} scenes, index.json says "
+                             f"{info['scenes']}; the cache is stale (re-run preprocess)")
+        self._readers[shard] = reader
+        while len(self._readers) > OPEN_SHARDS:
+            self._readers.popitem(last=False)
+        return reader
 
     def locate(self, i: int) -> tuple[int, int]:
         if not 0 <= i < len(self):

@@ -17,10 +17,12 @@ from typing import Any
 import numpy as np
 
 from trajbench.evaluation.store import PredictionStore, Provenance
+from trajbench.evaluation.store_files import CHUNK_SCENARIOS, StoreWriter
 from trajbench.registry import DATASETS
 from trajbench.scene import TrackCategory
 from trajbench.submission.av1 import read_av1
 from trajbench.submission.av2 import read_av2
+from trajbench.submission.av2_chunks import Av2Rows, av2_chunks, submission_scenario_ids
 from trajbench.submission.expected import ExpectedTracks, expected_tracks
 from trajbench.submission.problems import Problem, raise_if_any
 
@@ -104,3 +106,111 @@ def submission_to_store(
         np.array([r[0] for r in rows], dtype=str), np.array([r[1] for r in rows], dtype=str),
         np.array([r[2] for r in rows], dtype=np.int8), np.stack([r[3] for r in rows]),
         np.stack([r[4] for r in rows]).astype(np.float64), provenance)
+
+
+def submission_store_file(
+    path: str | Path,
+    dataset: str,
+    split: str,
+    out: str | Path,
+    adapter: Any,
+    root: str | Path,
+    known: set[str],
+    progress: bool = True,
+    chunk_scenarios: int = CHUNK_SCENARIOS,
+) -> tuple[Path, int, bool]:
+    """The submission at `path` written as a store file at `out` (float64, exact), with the
+    categories of the split's scored tracks for its scenarios that are in `known` (the split's
+    scenario ids; a track that is not scored there is a `SubmissionError`) and guessed ones for
+    the others (module docstring). AV2 files are converted chunk by chunk (`av2_chunks`), so
+    memory does not grow with the file; AV1 files are read whole. Returns ``(out, tracks,
+    several tracks in some scenario)``."""
+    path, out = Path(path), Path(out)
+    fmt = submission_format(path)
+    provenance = Provenance(dataset, split, "submission",
+                            extra={"submission": str(path), "format": fmt})
+    if fmt == "av1":
+        inside = set(submission_scenarios(path)) <= known
+        store = submission_to_store(path, dataset, split, root if inside else None,
+                                    progress=progress)
+        if not inside:
+            store = relabel(path, store, adapter, root, split, dataset, known, progress)
+        store.write(out, "float64")
+        return out, len(store), False
+    ids = submission_scenario_ids(path)
+    inside_ids = sorted(set(ids.tolist()) & known)
+    expected = (expected_tracks(adapter, root, split, inside_ids, dataset, progress=progress)
+                if inside_ids else None)
+    problems: list[Problem] = []
+    tracks, several = 0, False
+    writer: StoreWriter | None = None
+    try:
+        for rows in av2_chunks(path, chunk_scenarios):
+            cats, keep = _av2_categories(rows, expected, split, problems)
+            several |= len(np.unique(rows.scenario_ids)) < len(rows.scenario_ids)
+            if problems:
+                continue  # refused below, after every chunk was checked
+            part = PredictionStore(rows.scenario_ids[keep], rows.track_ids[keep], cats[keep],
+                                   rows.trajs[keep], rows.probs[keep], provenance)
+            if writer is None:
+                writer = StoreWriter(out, provenance, part.num_modes, part.num_steps, "float64")
+            writer.append(part)
+            tracks += len(part)
+        raise_if_any(str(path), problems)
+        if writer is None:
+            raise ValueError(f"{path}: the submission holds no predictions")
+    except BaseException:
+        if writer is not None:
+            writer.abort()
+        raise
+    writer.close()
+    return out, tracks, several
+
+
+def _av2_categories(rows: Av2Rows, expected: ExpectedTracks | None, split: str,
+                    problems: list[Problem]) -> tuple[np.ndarray, np.ndarray]:
+    """``(categories [G] int8, keep [G] bool)`` of one chunk's tracks: the split's for its
+    scenarios (a track it does not score is a problem), else FOCAL for a scenario's only track
+    and SCORED for several."""
+    _, inverse, counts = np.unique(rows.scenario_ids, return_inverse=True, return_counts=True)
+    guessed = np.where(counts[inverse] == 1, int(TrackCategory.FOCAL),
+                       int(TrackCategory.SCORED)).astype(np.int8)
+    cats = guessed.copy()
+    keep = np.ones(len(cats), dtype=bool)
+    if expected is None:
+        return cats, keep
+    for g, (sid, tid) in enumerate(zip(rows.scenario_ids.tolist(), rows.track_ids.tolist(),
+                                       strict=True)):
+        scored = expected.tracks.get(sid)
+        if scored is None:
+            continue  # not a scenario of the split: guessed
+        if tid in scored:
+            cats[g] = scored[tid]
+        else:
+            problems.append(Problem(sid, tid, f"not a scored track of {split}"))
+            keep[g] = False
+    return cats, keep
+
+
+def relabel(path: str | Path, store: PredictionStore, adapter: Any, root: str | Path,
+            split: str, dataset: str, known: set[str], progress: bool) -> PredictionStore:
+    """A store read without the dataset, with the split's categories (and AV1 focal ids) on the
+    rows of its scenarios; rows of other scenarios keep their guessed labels."""
+    inside = sorted(set(store.scenarios().tolist()) & known)
+    if not inside:
+        return store
+    expected = expected_tracks(adapter, root, split, inside, dataset, progress=progress)
+    tids, cats = store.track_ids.astype(object), store.categories.copy()
+    problems: list[Problem] = []
+    av1 = submission_format(path) == "av1"
+    for r in np.flatnonzero(np.isin(store.scenario_ids, inside)).tolist():
+        sid, tid = str(store.scenario_ids[r]), str(tids[r])
+        if av1:
+            tids[r], cats[r] = expected.focal[sid], TrackCategory.FOCAL
+        elif tid in expected.tracks[sid]:
+            cats[r] = expected.tracks[sid][tid]
+        else:
+            problems.append(Problem(sid, tid, f"not a scored track of {split}"))
+    raise_if_any(str(path), problems)
+    return PredictionStore(store.scenario_ids, tids.astype(str), cats, store.trajs, store.probs,
+                           store.provenance)
