@@ -64,9 +64,11 @@ library version), so two runs over the same files give byte-identical shards.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import math
+import os
 import threading
 import warnings
 from collections import OrderedDict
@@ -363,11 +365,13 @@ class _Entry:
 
 
 class ShardReader:
-    """Random access to the scenes of one shard: one memory map, one zstd frame per scene.
+    """Random access to the scenes of one shard: one zstd frame per scene.
 
     Reads the safetensors layout directly (8-byte header size, JSON header, raw little-endian
-    data); opening parses the header and decompresses the scenes' metadata, each `read`
-    decompresses and decodes one scene's frame (module docstring).
+    data); opening parses the header and decompresses the scenes' metadata, each `read` reads
+    one scene's frame with ``os.pread`` (no memory map of the scene data: pages a map touches
+    would stay resident, so reading a whole split would grow the process by the cache's size)
+    and decompresses and decodes it (module docstring).
     """
 
     def __init__(self, path: Path) -> None:
@@ -387,13 +391,32 @@ class ShardReader:
             self.metas: list[dict[str, Any]] = json.loads(_decompress(self._tensors["scenes/meta"]))
             self.offsets: list[int] = self._tensors["scenes/offsets"].tolist()
             self.schemas = [[_Entry(*e) for e in s] for s in json.loads(meta["schemas"])]
-            self._blob = self._tensors["scenes/blob"]
+            blob_lo, blob_hi = header["scenes/blob"]["data_offsets"]
         except (KeyError, TypeError, ValueError, zstandard.ZstdError) as exc:
             raise ValueError(f"{self.path}: corrupt shard ({type(exc).__name__}: {exc}); "
                              "re-run `trajbench preprocess` to rebuild it") from exc
-        if len(self.offsets) != len(self.metas) + 1 or self.offsets[-1] != len(self._blob):
+        self._blob_start, blob_size = start + blob_lo, blob_hi - blob_lo
+        if len(self.offsets) != len(self.metas) + 1 or self.offsets[-1] != blob_size:
             raise ValueError(f"{self.path}: corrupt shard (scene table and data disagree); "
                              "re-run `trajbench preprocess` to rebuild it")
+        self._fd: int | None = os.open(self.path, os.O_RDONLY)
+
+    def __del__(self) -> None:
+        fd = getattr(self, "_fd", None)
+        if fd is not None:
+            with contextlib.suppress(OSError):
+                os.close(fd)
+            self._fd = None
+
+    def _frame(self, i: int) -> bytes:
+        """The stored (compressed) bytes of scene `i`."""
+        lo, hi = self.offsets[i], self.offsets[i + 1]
+        assert self._fd is not None  # closed only when the reader is collected
+        data = os.pread(self._fd, hi - lo, self._blob_start + lo)
+        if len(data) != hi - lo:
+            raise ValueError(f"{self.path}: scene {i} is cut short (the file is truncated); "
+                             "re-run `trajbench preprocess` to rebuild it")
+        return data
 
     def __len__(self) -> int:
         return len(self.metas)
@@ -402,7 +425,7 @@ class ShardReader:
         """(schema entry, shape, stored bytes) of every key of scene `i`, in schema order."""
         if not 0 <= i < len(self):
             raise IndexError(f"scene {i} out of range for a shard of {len(self)} scenes")
-        raw = _decompress(self._blob[self.offsets[i] : self.offsets[i + 1]])
+        raw = _decompress(self._frame(i))
         buf = np.frombuffer(raw, dtype=np.uint8)
         sid = int.from_bytes(raw[:8], "little")
         if len(raw) < 8 or sid >= len(self.schemas):
