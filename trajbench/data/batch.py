@@ -118,18 +118,17 @@ class SceneDataset(Dataset):
 
 
 def _pad(parts: Sequence[np.ndarray], width: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Stack ragged ``[n_i, ...]`` arrays into zero-padded ``[B, width, ...]`` plus a mask."""
-    counts = np.array([len(p) for p in parts])
-    flat = torch.from_numpy(np.concatenate(parts, axis=0))
+    """Stack ragged ``[n_i, ...]`` arrays into zero-padded ``[B, width, ...]`` plus a mask.
+
+    One zeroed buffer (``np.zeros``: pages zeroed on first touch) and one slice copy per scene;
+    the dtype is that of `np.concatenate` of the parts."""
     b = len(parts)
-    rows = np.repeat(np.arange(b), counts)
-    cols = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
-    index = torch.from_numpy(rows * width + cols)
-    out = flat.new_zeros((b * width,) + tuple(flat.shape[1:]))
-    out[index] = flat
-    mask = torch.zeros(b * width, dtype=torch.bool)
-    mask[index] = True
-    return out.view((b, width) + tuple(flat.shape[1:])), mask.view(b, width)
+    out = np.zeros((b, width) + tuple(parts[0].shape[1:]), dtype=np.result_type(*parts))
+    mask = np.zeros((b, width), dtype=bool)
+    for i, part in enumerate(parts):
+        out[i, :len(part)] = part
+        mask[i, :len(part)] = True
+    return torch.from_numpy(out), torch.from_numpy(mask)
 
 
 def collate_scenes(samples: Sequence[Sample], with_rpe: bool = True) -> TensorDict:
