@@ -1,7 +1,11 @@
 """Benchmark of the synthetic generator: ``python benchmarks/bench_synth.py --format av2
 --scenes 1000 --workers 2`` writes into a temporary folder (or ``--out``) and prints scenes/s.
 
-The target is 1,000 AV2 scenes in under 60 s with 2 workers on 2 CPU cores.
+The target is 1,000 AV2 scenes in under 20 s with 2 workers on 2 idle CPU cores (at least
+50 scenes/s: a 24,984-scene split in under 9 minutes). Measured on 2 AMD EPYC cores (AVX512):
+300 scenes at about 46 scenes/s with 1 worker and 90 with 2 (before the batched simulation,
+cached geometry and the other fast paths of datasets/synthetic: 23 and 44; the files are
+byte-identical). Other processes on the cores show up directly in the 2-worker figure.
 """
 
 from __future__ import annotations

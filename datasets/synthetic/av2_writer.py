@@ -14,9 +14,10 @@ The table is built with pyarrow directly rather than with av2's
 
 from __future__ import annotations
 
-import json
+from collections.abc import Callable
 
 import numpy as np
+import orjson
 import pyarrow as pa
 import pyarrow.parquet as pq
 
@@ -65,30 +66,36 @@ def track_ids(scene: SynthScene) -> list[str]:
 
 
 def scenario_table(scene: SynthScene, scenario_id: str, city: str, start_ns: int) -> pa.Table:
-    """The scenario as an Arrow table with the released files' schema (`SCHEMA`)."""
+    """The scenario as an Arrow table with the released files' schema (`SCHEMA`).
+
+    String columns are gathered from the few distinct strings with Arrow's ``take`` rather than
+    converted from Python objects row by row (the same arrays, about 4 times faster)."""
     ids = track_ids(scene)
     tr, ts = np.nonzero(scene.valid)  # row-major: by track, then by timestep
     n = len(tr)
-    ids_arr = np.array(ids, dtype=object)
-    cat = scene.categories[tr].astype(np.int64)
-    types = np.array(scene.object_types, dtype=object)[tr]
+    rows = pa.array(tr)
+    same = pa.array(np.zeros(n, dtype=np.int32))
+
+    def strings(values: list[str], index: pa.Array) -> pa.Array:
+        return pa.array(values, type=pa.string()).take(index)
+
     columns = {
         "observed": ts < OBSERVED_STEPS,
-        "track_id": ids_arr[tr],
-        "object_type": types,
-        "object_category": cat,
+        "track_id": strings(ids, rows),
+        "object_type": strings(scene.object_types, rows),
+        "object_category": scene.categories[tr].astype(np.int64),
         "timestep": ts.astype(np.int64),
         "position_x": scene.positions[tr, ts, 0],
         "position_y": scene.positions[tr, ts, 1],
         "heading": scene.headings[tr, ts],
         "velocity_x": scene.velocities[tr, ts, 0],
         "velocity_y": scene.velocities[tr, ts, 1],
-        "scenario_id": np.full(n, scenario_id, dtype=object),
+        "scenario_id": strings([scenario_id], same),
         "start_timestamp": np.full(n, float(start_ns)),
         "end_timestamp": np.full(n, float(start_ns + (TOTAL_STEPS - 1) * STEP_NS)),
         "num_timestamps": np.full(n, TOTAL_STEPS, dtype=np.int64),
-        "focal_track_id": np.full(n, ids[scene.focal], dtype=object),
-        "city": np.full(n, city, dtype=object),
+        "focal_track_id": strings([ids[scene.focal]], same),
+        "city": strings([city], same),
     }
     return pa.Table.from_arrays(
         [pa.array(columns[f.name], type=f.type) for f in SCHEMA], schema=SCHEMA
@@ -102,10 +109,27 @@ def parquet_bytes(table: pa.Table) -> bytes:
     return sink.getvalue().to_pybytes()
 
 
-def _points(xy: np.ndarray, z: np.ndarray | float) -> list[dict[str, float]]:
-    zz = np.broadcast_to(np.asarray(z, dtype=np.float64), xy.shape[:1])
-    arr = np.round(np.column_stack([xy, zz]), 2).tolist()
-    return [{"x": x, "y": y, "z": z_} for x, y, z_ in arr]
+def _point_lists(
+    polylines: list[np.ndarray], flat: list[bool], height: Callable[[np.ndarray], np.ndarray]
+) -> list[list[dict[str, float]]]:
+    """The archive's point lists ``[{"x", "y", "z"}, ...]`` of `polylines`, coordinates rounded
+    to centimetres; `flat` ones get z = 0, the others ``height(xy)``. All polylines are rounded
+    and converted together (one ``np.round`` and one ``tolist``: the operations are
+    element-wise, so every value is the one a per-polyline conversion gives)."""
+    if not polylines:
+        return []
+    sizes = [len(p) for p in polylines]
+    pts = np.empty((sum(sizes), 3))
+    pts[:, :2] = np.concatenate(polylines)
+    ends = np.cumsum(sizes)
+    starts = ends - sizes
+    z = pts[:, 2]
+    z[:] = 0.0
+    raised = np.repeat(~np.asarray(flat), sizes)
+    z[raised] = height(pts[raised, :2])
+    rows = np.round(pts, 2).tolist()
+    dicts = [{"x": x, "y": y, "z": z_} for x, y, z_ in rows]
+    return [dicts[a:b] for a, b in zip(starts.tolist(), ends.tolist(), strict=True)]
 
 
 def map_archive(net: RoadNetwork, ground: tuple[float, float, float]) -> dict:
@@ -119,34 +143,44 @@ def map_archive(net: RoadNetwork, ground: tuple[float, float, float]) -> dict:
             + ground[2] * (xy[:, 1] - net.centre[1])
         )
 
+    lane_list = list(net.lanes.values())
+    polylines: list[np.ndarray] = []
+    flat: list[bool] = []
+    for lane in lane_list:
+        polylines += [lane.centerline, lane.left_boundary, lane.right_boundary]
+        flat += [True, False, False]
+    for poly in net.drivable:
+        polylines.append(poly)
+        flat.append(False)
+    for c in net.crossings:
+        polylines += [c.edge1, c.edge2]
+        flat += [False, False]
+    points = iter(_point_lists(polylines, flat, height))
     lanes = {}
-    for lane in net.lanes.values():
+    for lane in lane_list:
+        centre, left, right = next(points), next(points), next(points)
         lanes[str(lane.id)] = {
-            "centerline": _points(lane.centerline, 0.0),
+            "centerline": centre,
             "id": lane.id,
             "is_intersection": lane.is_intersection,
             "lane_type": lane.lane_type,
-            "left_lane_boundary": _points(lane.left_boundary, height(lane.left_boundary)),
+            "left_lane_boundary": left,
             "left_lane_mark_type": lane.left_mark,
             "left_neighbor_id": lane.left_neighbor,
             "predecessors": list(lane.predecessors),
-            "right_lane_boundary": _points(lane.right_boundary, height(lane.right_boundary)),
+            "right_lane_boundary": right,
             "right_lane_mark_type": lane.right_mark,
             "right_neighbor_id": lane.right_neighbor,
             "successors": list(lane.successors),
         }
     areas = {}
-    for k, poly in enumerate(net.drivable):
+    for k in range(len(net.drivable)):
         area_id = _area_id(net, k)
-        areas[str(area_id)] = {"area_boundary": _points(poly, height(poly)), "id": area_id}
-    crossings = {
-        str(c.id): {
-            "edge1": _points(c.edge1, height(c.edge1)),
-            "edge2": _points(c.edge2, height(c.edge2)),
-            "id": c.id,
-        }
-        for c in net.crossings
-    }
+        areas[str(area_id)] = {"area_boundary": next(points), "id": area_id}
+    crossings = {}
+    for c in net.crossings:
+        edge1, edge2 = next(points), next(points)
+        crossings[str(c.id)] = {"edge1": edge1, "edge2": edge2, "id": c.id}
     return {"drivable_areas": areas, "lane_segments": lanes, "pedestrian_crossings": crossings}
 
 
@@ -156,5 +190,12 @@ def _area_id(net: RoadNetwork, k: int) -> int:
 
 
 def map_json_bytes(archive: dict) -> bytes:
-    """Serialise like the released archives: one line, sorted keys, ", " / ": " separators."""
-    return json.dumps(archive, sort_keys=True).encode("utf-8")
+    """Serialise like the released archives: one line, sorted keys, ", " / ": " separators.
+
+    The bytes are those of ``json.dumps(archive, sort_keys=True)``, written about ten times
+    faster with orjson: its compact output differs only in the separators (no string of an
+    archive contains "," or ":") and formats floats like ``repr`` in the archive's range
+    (coordinates rounded to centimetres: 0 or 0.01 <= |x| < 1e16, where ``repr`` uses no
+    exponent; tests/datasets/synthetic/test_generator.py compares the two)."""
+    compact = orjson.dumps(archive, option=orjson.OPT_SORT_KEYS)
+    return compact.replace(b",", b", ").replace(b":", b": ")

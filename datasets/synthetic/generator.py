@@ -6,10 +6,15 @@ are generated; the AV1 city maps depend on ``seed`` only. Files are written unde
 name and moved into place with ``os.replace``, so an interrupted run never leaves a partial file
 under a final name; a re-run skips scenes whose files all exist. Two runs must not write into
 the same folder at the same time.
+
+Speed: each worker takes chunks of up to 32 scenes and draws them in lockstep
+(`motion.run_many`: their road-user simulations run as one batch); workers write their files
+themselves and return a count. Neither changes a single byte of the output.
 """
 
 from __future__ import annotations
 
+import gc
 import os
 import time
 import uuid
@@ -22,10 +27,10 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from trajbench.datasets.synthetic import av1_writer, av2_writer
+from trajbench.datasets.synthetic import av1_writer, av2_writer, motion
 from trajbench.datasets.synthetic.network import IdSource
 from trajbench.datasets.synthetic.roads import build_network
-from trajbench.datasets.synthetic.scenes import SceneSpec, SynthScene, make_scene
+from trajbench.datasets.synthetic.scenes import SceneSpec, SynthScene, make_scene_steps
 
 FORMATS = ("av2", "av1")
 SPLIT_CODES = {"train": 0, "val": 1, "test": 2}
@@ -76,10 +81,16 @@ def av2_scenario_id(rng: np.random.Generator) -> str:
     return str(uuid.UUID(bytes=rng.bytes(16), version=4))
 
 
-def draw_av2_scene(
-    rng: np.random.Generator,
-) -> tuple[SynthScene, str, int, tuple[float, float, float]]:
+Av2Draw = tuple[SynthScene, str, int, tuple[float, float, float]]
+
+
+def draw_av2_scene(rng: np.random.Generator) -> Av2Draw:
     """One AV2 scene on a fresh network placed in a random city: (scene, city, start ns, ground)."""
+    return motion.run(draw_av2_scene_steps(rng))
+
+
+def draw_av2_scene_steps(rng: np.random.Generator) -> motion.Steps[Av2Draw]:
+    """`draw_av2_scene` as `motion.Steps` (its simulations can run with other scenes')."""
     city = str(rng.choice(av2_writer.CITIES))
     (xa, xb), (ya, yb) = av2_writer.CITY_AREAS[city]
     while True:
@@ -87,7 +98,7 @@ def draw_av2_scene(
         net = build_network(rng, ids, bikes=AV2_SPEC.bikes)
         offset = np.array([rng.uniform(xa, xb), rng.uniform(ya, yb)])
         net = net.transformed(float(rng.uniform(-np.pi, np.pi)), offset)
-        scene = make_scene(rng, net, AV2_SPEC)
+        scene = yield from make_scene_steps(rng, net, AV2_SPEC)
         if scene is not None:
             break
     start_ns = int(rng.integers(315_960_000, 316_000_000)) * 1_000_000_000
@@ -100,7 +111,8 @@ def draw_av2_scene(
     return scene, city, start_ns, ground
 
 
-def _av2_scene(seed: int, split: str, index: int, split_dir: Path) -> bool:
+def _av2_scene(seed: int, split: str, index: int, split_dir: Path) -> motion.Steps[bool]:
+    """Write scene `index` unless its files exist (then False): as `motion.Steps`."""
     rng = scene_rng(seed, split, index)
     sid = av2_scenario_id(rng)
     folder = split_dir / sid
@@ -108,7 +120,7 @@ def _av2_scene(seed: int, split: str, index: int, split_dir: Path) -> bool:
     map_path = folder / f"log_map_archive_{sid}.json"
     if pq_path.is_file() and map_path.is_file():
         return False
-    scene, city, start_ns, ground = draw_av2_scene(rng)
+    scene, city, start_ns, ground = yield from draw_av2_scene_steps(rng)
     if split == "test":
         scene = scene.truncated(TEST_STEPS["av2"])
     folder.mkdir(parents=True, exist_ok=True)
@@ -121,23 +133,31 @@ def _av2_scene(seed: int, split: str, index: int, split_dir: Path) -> bool:
 
 def draw_av1_scene(seed: int, rng: np.random.Generator) -> tuple[SynthScene, str, float]:
     """One AV1 sequence on a random tile of a random city map: (scene, city, start seconds)."""
+    return motion.run(draw_av1_scene_steps(seed, rng))
+
+
+def draw_av1_scene_steps(
+    seed: int, rng: np.random.Generator
+) -> motion.Steps[tuple[SynthScene, str, float]]:
+    """`draw_av1_scene` as `motion.Steps`."""
     city = "PIT" if rng.random() < 0.55 else "MIA"
     nets = av1_writer.city_tiles(seed, city)
     while True:
         net = nets[int(rng.integers(len(nets)))]
-        scene = make_scene(rng, net, AV1_SPEC)
+        scene = yield from make_scene_steps(rng, net, AV1_SPEC)
         if scene is not None:
             break
     start = float(rng.integers(315_960_000, 315_990_000)) + float(rng.random())
     return scene, city, start
 
 
-def _av1_scene(seed: int, split: str, index: int, data_dir: Path) -> bool:
+def _av1_scene(seed: int, split: str, index: int, data_dir: Path) -> motion.Steps[bool]:
+    """Write sequence `index` unless its file exists (then False): as `motion.Steps`."""
     path = data_dir / f"{index + 1}.csv"
     if path.is_file():
         return False
     rng = scene_rng(seed, split, index)
-    scene, city, start = draw_av1_scene(seed, rng)
+    scene, city, start = yield from draw_av1_scene_steps(seed, rng)
     if split == "test":
         scene = scene.truncated(TEST_STEPS["av1"])
     atomic_write(path, av1_writer.csv_text(scene, city, start).encode("utf-8"))
@@ -166,8 +186,14 @@ def write_av1_maps(map_dir: Path, seed: int) -> tuple[Path, ...]:
 
 
 def _run_chunk(fmt: str, seed: int, split: str, indices: list[int], folder: str) -> int:
+    """Write the scenes `indices` (their simulations run together); how many were written."""
     job = _av2_scene if fmt == "av2" else _av1_scene
-    return sum(job(seed, split, i, Path(folder)) for i in indices)
+    return sum(motion.run_many([job(seed, split, i, Path(folder)) for i in indices]))
+
+
+def _worker_init() -> None:
+    """Pool worker start: exempt the inherited objects from garbage collection (see `generate`)."""
+    gc.freeze()
 
 
 def _chunks(n: int, size: int) -> Iterator[list[int]]:
@@ -206,21 +232,19 @@ def generate(
         folder.mkdir(parents=True, exist_ok=True)
     workers = max(1, int(workers))
     size = max(1, min(32, num_scenes // (workers * 8) or 1))
-    written = 0
-    with tqdm(total=num_scenes, disable=not progress, unit="scene", desc=f"{fmt} {split}") as bar:
-        if workers == 1:
-            for chunk in _chunks(num_scenes, size):
-                written += _run_chunk(fmt, seed, split, chunk, str(folder))
-                bar.update(len(chunk))
-        else:
-            with ProcessPoolExecutor(max_workers=workers) as pool:
-                futures = [
-                    (len(c), pool.submit(_run_chunk, fmt, seed, split, c, str(folder)))
-                    for c in _chunks(num_scenes, size)
-                ]
-                for n, fut in futures:
-                    written += fut.result()
-                    bar.update(n)
+    # A scene allocates thousands of small containers (map points, lanes), so full garbage
+    # collections run every few scenes, and each one walks every object of the process (about
+    # 130,000 once trajbench is imported): 8 % of the run time before the other speedups, more
+    # after. Freezing the objects that exist before the run leaves the collector only the
+    # generator's own (no output changes); workers freeze what they inherit.
+    frozen = gc.get_freeze_count() == 0
+    if frozen:
+        gc.freeze()
+    try:
+        written = _run_all(fmt, seed, split, num_scenes, folder, workers, size, progress)
+    finally:
+        if frozen:
+            gc.unfreeze()
     return SynthReport(
         format=fmt,
         split=split,
@@ -230,3 +254,32 @@ def generate(
         seconds=time.perf_counter() - t0,
         map_files=map_files,
     )
+
+
+def _run_all(
+    fmt: str,
+    seed: int,
+    split: str,
+    num_scenes: int,
+    folder: Path,
+    workers: int,
+    size: int,
+    progress: bool,
+) -> int:
+    """Generate every scene (in this process or in `workers` processes); scenes written."""
+    written = 0
+    with tqdm(total=num_scenes, disable=not progress, unit="scene", desc=f"{fmt} {split}") as bar:
+        if workers == 1:
+            for chunk in _chunks(num_scenes, size):
+                written += _run_chunk(fmt, seed, split, chunk, str(folder))
+                bar.update(len(chunk))
+        else:
+            with ProcessPoolExecutor(max_workers=workers, initializer=_worker_init) as pool:
+                futures = [
+                    (len(c), pool.submit(_run_chunk, fmt, seed, split, c, str(folder)))
+                    for c in _chunks(num_scenes, size)
+                ]
+                for n, fut in futures:
+                    written += fut.result()
+                    bar.update(n)
+    return written

@@ -7,6 +7,7 @@ All geometry is in one planar frame (a local frame while a network is built, the
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 
@@ -55,6 +56,17 @@ class Corridor:
     right_edge: float
     shoulder: float = 0.6
     crossing_s: float | None = None
+    _sampled: tuple[np.ndarray, np.ndarray, np.ndarray] | None = field(
+        default=None, init=False, repr=False, compare=False
+    )
+
+    def sampled(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The reference resampled every metre ``[P, 2]``, its arc length ``[P]`` and left
+        normals ``[P, 2]`` (cached; ``pl.offset(points, d) == points + d * normals``)."""
+        if self._sampled is None:
+            points = pl.resample(self.ref, 1.0)
+            self._sampled = (points, pl.arclength(points), pl.left_normals(points))
+        return self._sampled
 
 
 @dataclass
@@ -82,6 +94,10 @@ class RoadNetwork:
     parking: list[np.ndarray]
     centre: np.ndarray
     _cum: dict[int, np.ndarray] = field(default_factory=dict, repr=False, compare=False)
+    #: driving paths by lane sequence (`routes.build_path`); geometry only, no random draws
+    path_cache: dict[tuple[int, ...], Any] = field(
+        default_factory=dict, init=False, repr=False, compare=False
+    )
 
     def lane_cum(self, lane_id: int) -> np.ndarray:
         """Cumulative arc length ``[P]`` of a lane's centerline (cached)."""

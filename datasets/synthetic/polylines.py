@@ -2,17 +2,77 @@
 
 Conventions: a polyline is ``[P, 2]``; arc length ``s`` starts at 0 at its first point; the left
 normal of a direction ``(dx, dy)`` is ``(-dy, dx)`` (positive offsets move to the left).
+
+The generator calls these helpers hundreds of thousands of times on arrays of a few dozen
+points, where numpy's per-call overhead dominates. `linspace`, `gradient`, `unwrap` and the
+bodies below therefore spell out exactly the floating-point operations of ``np.linspace``,
+``np.gradient`` (unit spacing, first-order edges) and ``np.unwrap`` without their argument
+handling: the results are bit-identical (tests/datasets/synthetic/test_synth_scenes.py compares
+them), so the generated files do not change.
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+
+_PI = math.pi
+
+
+def linspace(start: float, stop: float, num: int) -> np.ndarray:
+    """``np.linspace(start, stop, num)`` for scalar ends (same values, bit for bit)."""
+    start, stop = float(start), float(stop)
+    y = np.arange(num, dtype=np.float64)
+    delta = stop - start
+    if num > 1:
+        div = num - 1
+        step = delta / div
+        if step == 0:
+            y /= div
+            y *= delta
+        else:
+            y *= step
+    else:
+        y = y * delta
+    y += start
+    if num > 1:
+        y[-1] = stop
+    return y
+
+
+def gradient(f: np.ndarray) -> np.ndarray:
+    """``np.gradient(f, axis=0)`` with unit spacing for float64 ``f [P, ...]``, ``P >= 2``."""
+    if len(f) < 2:
+        return np.gradient(f, axis=0)  # raises like numpy
+    out = np.empty(f.shape)
+    out[1:-1] = (f[2:] - f[:-2]) / 2.0
+    out[0] = f[1] - f[0]
+    out[-1] = f[-1] - f[-2]
+    return out
+
+
+def unwrap(p: np.ndarray) -> np.ndarray:
+    """``np.unwrap(p)`` (period 2 pi) for a float64 ``p [P]``."""
+    dd = p[1:] - p[:-1]
+    ddmod = np.mod(dd - -_PI, 2 * _PI) + -_PI
+    np.copyto(ddmod, _PI, where=(ddmod == -_PI) & (dd > 0))
+    ph_correct = ddmod - dd
+    np.copyto(ph_correct, 0, where=np.abs(dd) < _PI)
+    up = np.array(p, dtype=np.float64)
+    up[1:] = p[1:] + ph_correct.cumsum()
+    return up
 
 
 def arclength(poly: np.ndarray) -> np.ndarray:
     """Cumulative arc length ``[P]`` of ``poly [P, 2]``."""
-    step = np.hypot(*np.diff(poly, axis=0).T)
-    return np.concatenate([[0.0], np.cumsum(step)])
+    if len(poly) < 2:
+        return np.zeros(1)
+    d = poly[1:] - poly[:-1]
+    out = np.empty(len(poly))
+    out[0] = 0.0
+    np.cumsum(np.hypot(d[:, 0], d[:, 1]), out=out[1:])
+    return out
 
 
 def at_distance(poly: np.ndarray, cum: np.ndarray, s: np.ndarray) -> np.ndarray:
@@ -21,9 +81,9 @@ def at_distance(poly: np.ndarray, cum: np.ndarray, s: np.ndarray) -> np.ndarray:
     Distances outside ``[0, length]`` extrapolate linearly along the first / last segment.
     """
     s = np.asarray(s, dtype=np.float64)
-    x = np.interp(s, cum, poly[:, 0])
-    y = np.interp(s, cum, poly[:, 1])
-    out = np.stack([x, y], axis=-1)
+    out = np.empty(s.shape + (2,))
+    out[..., 0] = np.interp(s, cum, poly[:, 0])
+    out[..., 1] = np.interp(s, cum, poly[:, 1])
     if len(poly) >= 2:
         before, after = s < 0.0, s > cum[-1]
         if before.any():
@@ -38,13 +98,13 @@ def at_distance(poly: np.ndarray, cum: np.ndarray, s: np.ndarray) -> np.ndarray:
 def resample(poly: np.ndarray, spacing: float, min_points: int = 2) -> np.ndarray:
     """Resample ``poly`` to equally spaced points (about `spacing` metres apart, ends kept)."""
     cum = arclength(poly)
-    n = max(min_points, int(np.ceil(cum[-1] / spacing)) + 1)
-    return at_distance(poly, cum, np.linspace(0.0, cum[-1], n))
+    n = max(min_points, math.ceil(cum[-1] / spacing) + 1)
+    return at_distance(poly, cum, linspace(0.0, cum[-1], n))
 
 
 def tangents(poly: np.ndarray) -> np.ndarray:
     """Unit tangents ``[P, 2]`` (central differences, one-sided at the ends)."""
-    d = np.gradient(poly, axis=0)
+    d = gradient(poly)
     return d / np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-9)[:, None]
 
 
@@ -56,9 +116,16 @@ def headings(poly: np.ndarray) -> np.ndarray:
 
 def offset(poly: np.ndarray, d: float | np.ndarray) -> np.ndarray:
     """Shift ``poly`` by ``d`` metres along its left normal (``d`` scalar or ``[P]``)."""
+    return poly + np.asarray(d, dtype=np.float64)[..., None] * left_normals(poly)
+
+
+def left_normals(poly: np.ndarray) -> np.ndarray:
+    """Unit left normals ``[P, 2]`` of ``poly`` (what `offset` shifts along)."""
     t = tangents(poly)
-    normal = np.stack([-t[:, 1], t[:, 0]], axis=-1)
-    return poly + np.asarray(d, dtype=np.float64)[..., None] * normal
+    normal = np.empty_like(t)
+    normal[:, 0] = -t[:, 1]
+    normal[:, 1] = t[:, 0]
+    return normal
 
 
 def curve(
@@ -93,9 +160,12 @@ def bezier(
     """
     k = 0.4 * float(np.hypot(*(p1 - p0)))
     c0, c1 = p0 + k * d0, p1 - k * d1
-    u = np.linspace(0.0, 1.0, 64)[:, None]
+    u = _BEZIER_U
     pts = (1 - u) ** 3 * p0 + 3 * (1 - u) ** 2 * u * c0 + 3 * (1 - u) * u**2 * c1 + u**3 * p1
     return resample(pts, spacing)
+
+
+_BEZIER_U = np.linspace(0.0, 1.0, 64)[:, None]
 
 
 def curvature(poly: np.ndarray) -> np.ndarray:
@@ -111,16 +181,19 @@ def moving_average(x: np.ndarray, width: int, axis: int = -1) -> np.ndarray:
     if width <= 1:
         return x
     half = width // 2
-    pad = [(0, 0)] * x.ndim
-    pad[axis] = (half, half)
-    xp = np.pad(x, pad, mode="edge")
-    c = np.cumsum(xp, axis=axis, dtype=np.float64)
-    zero = np.zeros_like(np.take(c, [0], axis=axis))
-    c = np.concatenate([zero, c], axis=axis)
+    axis = axis % x.ndim
     n = x.shape[axis]
-    return (
-        np.take(c, np.arange(width, width + n), axis=axis) - np.take(c, np.arange(n), axis=axis)
-    ) / width
+    # edge padding, a leading zero and a running sum along `axis`, built in one buffer
+    shape = list(x.shape)
+    shape[axis] = n + 2 * half + 1
+    c = np.empty(shape)
+    lead = (slice(None),) * axis
+    c[lead + (slice(0, 1),)] = 0.0
+    c[lead + (slice(1, half + 1),)] = x[lead + (slice(0, 1),)]
+    c[lead + (slice(half + 1, half + 1 + n),)] = x
+    c[lead + (slice(half + 1 + n, None),)] = x[lead + (slice(n - 1, n),)]
+    np.cumsum(c[lead + (slice(1, None),)], axis=axis, out=c[lead + (slice(1, None),)])
+    return (c[lead + (slice(width, width + n),)] - c[lead + (slice(0, n),)]) / width
 
 
 def rasterize(

@@ -14,6 +14,7 @@ import numpy as np
 
 from trajbench.datasets.synthetic import motion
 from trajbench.datasets.synthetic import polylines as pl
+from trajbench.datasets.synthetic.draws import Choice
 from trajbench.datasets.synthetic.network import Corridor, RoadNetwork
 from trajbench.datasets.synthetic.routes import Path, build_path, vehicle_start_lanes
 
@@ -26,6 +27,10 @@ ROAD_USERS = {
 }
 STATIC_TYPES = ("static", "background", "construction", "riderless_bicycle")
 STATIC_P = (0.5, 0.25, 0.15, 0.1)
+STATIC_KIND = Choice(STATIC_TYPES, STATIC_P)
+CYCLISTS = Choice([0, 1, 2, 3], [0.3, 0.35, 0.2, 0.15])
+VEHICLE_KIND = Choice(["vehicle", "bus", "motorcyclist"], [0.92, 0.04, 0.04])
+PED_MODE = Choice(["cross", "walk", "stand"], [0.45, 0.35, 0.2])
 
 
 @dataclass
@@ -56,9 +61,18 @@ def populate(
 ) -> Candidates:
     """Draw and move every candidate of a scene; ``times [S]`` (s) include `warmup` leading
     steps that are simulated but not returned."""
+    return motion.run(populate_steps(rng, net, times, warmup, bikes))
+
+
+def populate_steps(
+    rng: np.random.Generator, net: RoadNetwork, times: np.ndarray, warmup: int, bikes: bool
+) -> motion.Steps[Candidates]:
+    """`populate` as `motion.Steps`: yields the road users' simulation, returns the
+    candidates (so that `motion.run_many` can simulate several scenes together)."""
     window = times[warmup:]
+    road = yield from _road_users(rng, net, times, warmup, bikes)
     drawn = [
-        _road_users(rng, net, times, warmup, bikes),
+        road,
         _pedestrians(rng, net, window),
         _parked(rng, net, len(window)),
         _static(rng, net, len(window)),
@@ -101,20 +115,20 @@ def _pack(
 
 def _road_users(
     rng: np.random.Generator, net: RoadNetwork, times: np.ndarray, warmup: int, bikes: bool
-) -> Candidates:
-    """Vehicles and cyclists on paths, placed apart from each other and moved with IDM."""
+) -> motion.Steps[Candidates]:
+    """Vehicles and cyclists on paths, placed apart from each other and moved with IDM (the
+    simulation is yielded; no random draws follow it)."""
     veh_lanes = vehicle_start_lanes(net)
     bike_lanes = vehicle_start_lanes(net, "BIKE") if bikes else []
     outer = [k for k in veh_lanes if net.lanes[k].right_neighbor is None]
     lane_len = {k: float(net.lane_cum(k)[-1]) for k in net.lanes}
     total = sum(lane_len[k] for k in veh_lanes)
     n_target = int(np.clip(rng.poisson(total / 30.0), 10, 42))
-    if bike_lanes:
-        n_cyc = int(rng.choice([0, 1, 2, 3], p=[0.3, 0.35, 0.2, 0.15]))
-    else:  # cyclists in a vehicle lane hold up the traffic behind them: keep them rare
-        n_cyc = int(rng.random() < 0.2)
+    # without bike lanes, cyclists hold up the traffic behind them in a vehicle lane: keep them rare
+    n_cyc = CYCLISTS(rng) if bike_lanes else int(rng.random() < 0.2)
     weights = np.array([lane_len[k] for k in veh_lanes])
     weights /= weights.sum()
+    lane_choice = Choice(veh_lanes, weights)
     paths: list[Path] = []
     types: list[str] = []
     s0: list[float] = []
@@ -127,8 +141,8 @@ def _road_users(
             pool = bike_lanes or outer
             lane = int(pool[int(rng.integers(len(pool)))])
         else:
-            kind = str(rng.choice(["vehicle", "bus", "motorcyclist"], p=[0.92, 0.04, 0.04]))
-            lane = int(rng.choice(veh_lanes, p=weights))
+            kind = VEHICLE_KIND(rng)
+            lane = int(lane_choice(rng))
         entry = not net.lanes[lane].predecessors and rng.random() < 0.35
         start = -float(rng.uniform(5.0, 140.0)) if entry else float(rng.uniform(0, lane_len[lane]))
         line = net.lanes[lane].centerline
@@ -181,7 +195,7 @@ def _road_users(
         a_noise=motion.smooth_noise(rng, (n, steps), 0.08, 15),
         a_lat=rng.uniform(lat[:, 0], lat[:, 1]),
     )
-    s = motion.simulate(paths, drv, times)[:, warmup:]
+    s = (yield (paths, drv, times))[:, warmup:]
     pos = np.stack([pl.at_distance(p.points, p.cum, s[i]) for i, p in enumerate(paths)])
     tan = np.stack([np.interp(s[i], p.cum, p.heading) for i, p in enumerate(paths)])
     length = np.array([p.length for p in paths])
@@ -203,9 +217,8 @@ def _road_users(
 def _sidewalk(cor: Corridor, side: int, rng: np.random.Generator) -> np.ndarray:
     """Sidewalk polyline ``[P, 2]`` along the corridor reference, `side` +1 left / -1 right."""
     edge = cor.left_edge if side > 0 else cor.right_edge
-    return pl.offset(
-        pl.resample(cor.ref, 1.0), side * (edge + cor.shoulder + rng.uniform(1.0, 3.0))
-    )
+    points, _, normals = cor.sampled()
+    return points + float(side * (edge + cor.shoulder + rng.uniform(1.0, 3.0))) * normals
 
 
 def _pedestrians(
@@ -219,12 +232,12 @@ def _pedestrians(
     # (corridor, arc length of its crossing) of the corridors that have one
     with_crossing = [(c, c.crossing_s) for c in net.corridors if c.crossing_s is not None]
     for _ in range(n_ped):
-        mode = str(rng.choice(["cross", "walk", "stand"], p=[0.45, 0.35, 0.2]))
+        mode = PED_MODE(rng)
         if mode == "cross" and with_crossing:
             cor, crossing_s = with_crossing[int(rng.integers(len(with_crossing)))]
             side = int(rng.choice([-1, 1]))
             a, b = _sidewalk(cor, side, rng), _sidewalk(cor, -side, rng)
-            i_c = int(np.searchsorted(pl.arclength(pl.resample(cor.ref, 1.0)), crossing_s))
+            i_c = int(np.searchsorted(cor.sampled()[1], crossing_s))
             d1, d2 = int(rng.integers(5, 40)), int(rng.integers(5, 40))
             leg1 = a[np.arange(min(len(a) - 1, i_c + d1), i_c, -1)]
             if rng.random() < 0.5:
@@ -253,7 +266,7 @@ def _pedestrians(
             s = np.full(t, float(rng.uniform(0.0, pl.arclength(path)[-1])))
         cum = pl.arclength(path)
         xy = pl.at_distance(path, cum, s)
-        h = np.interp(s, cum, np.unwrap(pl.headings(path)))
+        h = np.interp(s, cum, pl.unwrap(pl.headings(path)))
         if mode == "stand":
             h = np.full(t, float(rng.uniform(-np.pi, np.pi)))
         types.append("pedestrian")
@@ -278,7 +291,7 @@ def _parked(rng: np.random.Generator, net: RoadNetwork, t: int) -> Candidates | 
                 spots.append(float(x))
         if not spots:
             continue
-        heads = np.interp(spots, cum, np.unwrap(pl.headings(line)))
+        heads = np.interp(spots, cum, pl.unwrap(pl.headings(line)))
         for s, h in zip(spots, heads, strict=True):
             xy = pl.at_distance(line, cum, np.array([s]))[0]
             types.append("vehicle")
@@ -295,7 +308,7 @@ def _static(rng: np.random.Generator, net: RoadNetwork, t: int) -> Candidates | 
     types, pos, tan, present, dims = [], [], [], [], []
     for _ in range(n):
         cor = net.corridors[int(rng.integers(len(net.corridors)))]
-        kind = str(rng.choice(STATIC_TYPES, p=STATIC_P))
+        kind = STATIC_KIND(rng)
         side = int(rng.choice([-1, 1]))
         edge = cor.left_edge if side > 0 else cor.right_edge
         d = edge + (
@@ -303,10 +316,9 @@ def _static(rng: np.random.Generator, net: RoadNetwork, t: int) -> Candidates | 
             if kind == "construction"
             else cor.shoulder + rng.uniform(0.8, 4.0)
         )
-        ref = pl.resample(cor.ref, 1.0)
-        cum = pl.arclength(ref)
+        ref, cum, normals = cor.sampled()
         s = float(rng.uniform(0, cum[-1]))
-        xy = pl.at_distance(pl.offset(ref, side * d), cum, np.array([s]))[0]
+        xy = pl.at_distance(ref + float(side * d) * normals, cum, np.array([s]))[0]
         types.append(kind)
         pos.append(np.repeat(xy[None], t, axis=0))
         tan.append(np.full(t, float(rng.uniform(-np.pi, np.pi))))

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from trajbench.datasets.synthetic import polylines as pl
+from trajbench.datasets.synthetic.draws import Choice
 from trajbench.datasets.synthetic.network import Corridor, Crossing, IdSource, Lane, RoadNetwork
 
 BIKE_WIDTH = 1.6
@@ -25,6 +26,14 @@ CENTRE_MARK_P = (0.75, 0.1, 0.1, 0.05)
 SAMPLE_SPACING = 2.0  # metres between centerline / boundary points
 KINDS = ("crossroads", "tjunction", "straight", "curved")
 KIND_P = (0.45, 0.25, 0.15, 0.15)
+# the weighted draws (`draws.Choice`: the same draws as rng.choice(items, p=p), faster)
+_KIND = Choice(KINDS, KIND_P)
+_CENTRE_MARK = Choice(CENTRE_MARKS, CENTRE_MARK_P)
+_ROAD_LANES = Choice([1, 2, 3], [0.35, 0.45, 0.2])
+_MAIN_LANES = Choice([1, 2, 3], [0.4, 0.4, 0.2])
+_SIDE_LANES = Choice([1, 2], [0.6, 0.4])
+_CONTROL = Choice(["light", "stop", "none"], [0.6, 0.25, 0.15])
+_ARM_BEND = Choice([-1, 0, 1], [0.2, 0.6, 0.2])
 
 
 @dataclass
@@ -47,7 +56,7 @@ def build_network(
     Every drivable point lies within about `reach` metres (+ 3 %) of the origin; `bikes` allows
     bike lanes (AV2 only: AV1 maps have vehicle lanes only).
     """
-    kind = str(rng.choice(KINDS, p=KIND_P))
+    kind = _KIND(rng)
     width = float(rng.uniform(3.2, 3.8))
     bike = bikes and rng.random() < 0.25
     net = RoadNetwork(kind, {}, [], [], [], [], np.zeros(2))
@@ -76,7 +85,7 @@ def _two_way_road(
     else:
         ref = pl.curve(np.zeros(2), 0.0, [(length, 0.0)])
     ref = ref - 0.5 * (ref.min(axis=0) + ref.max(axis=0))
-    n_fwd = int(rng.choice([1, 2, 3], p=[0.35, 0.45, 0.2]))
+    n_fwd = _ROAD_LANES(rng)
     n_bwd = n_fwd if rng.random() < 0.8 else int(rng.integers(1, 4))
     breaks = _breaks(rng, length, 25.0, 60.0)
     crossing = None
@@ -102,8 +111,8 @@ def _intersection(
     if n_arms == 3:
         drop = int(rng.integers(4))
         angles, pattern = np.delete(angles, drop), np.delete(pattern, drop)
-    main_lanes = int(rng.choice([1, 2, 3], p=[0.4, 0.4, 0.2]))
-    side_lanes = int(rng.choice([1, 2], p=[0.6, 0.4])) if rng.random() < 0.6 else main_lanes
+    main_lanes = _MAIN_LANES(rng)
+    side_lanes = _SIDE_LANES(rng) if rng.random() < 0.6 else main_lanes
     bike_w = BIKE_WIDTH if bike else 0.0
     lanes_per_arm = []
     for a in range(len(angles)):
@@ -111,14 +120,14 @@ def _intersection(
         lanes_per_arm.append((n, n if rng.random() < 0.85 else max(1, n - 1)))  # (n_in, n_out)
     half = max(max(ni, no) * w + bike_w + 0.5 for ni, no in lanes_per_arm)
     r0 = 1.4 * half + 3.0
-    control = str(rng.choice(["light", "stop", "none"], p=[0.6, 0.25, 0.15]))
+    control = _CONTROL(rng)
     groups = pattern % 2
     roads: list[_Road] = []
     for a, theta in enumerate(angles):
         n_in, n_out = lanes_per_arm[a]
         length = float(rng.uniform(0.65, 0.98) * reach - r0)
         straight = float(rng.uniform(25, 45))
-        kappa = float(rng.choice([-1, 0, 1], p=[0.2, 0.6, 0.2]) * rng.uniform(1 / 600, 1 / 250))
+        kappa = float(_ARM_BEND(rng) * rng.uniform(1 / 600, 1 / 250))
         start = r0 * np.array([np.cos(theta), np.sin(theta)])
         ref = pl.curve(start, float(theta), [(straight, 0.0), (length - straight, kappa)])
         first = float(rng.uniform(22, 35))
@@ -181,8 +190,8 @@ def _road(
     """Add the lanes, drivable polygon, corridor and parking lines of one two-way road
     (`mouth`: the reference line starts at a junction rather than at the map edge)."""
     cum = pl.arclength(ref)
-    ref_heading = np.unwrap(pl.headings(ref))
-    centre_mark = str(rng.choice(CENTRE_MARKS, p=CENTRE_MARK_P))
+    ref_heading = pl.unwrap(pl.headings(ref))
+    centre_mark = _CENTRE_MARK(rng)
     bike_w = BIKE_WIDTH if bike else 0.0
     shoulder = 2.4 if parking else 0.6
     fwd: list[list[int]] = []
@@ -191,7 +200,7 @@ def _road(
     bike_bwd: list[int] = []
     for a, b in zip(breaks[:-1], breaks[1:], strict=True):
         n_pts = max(2, int(np.ceil((b - a) / SAMPLE_SPACING)) + 1)
-        s_sub = np.linspace(a, b, n_pts)
+        s_sub = pl.linspace(a, b, n_pts)
         h = np.interp(s_sub, cum, ref_heading)
         # points and left normals of the reference, shared by the pieces on both sides of a cut
         sub = (pl.at_distance(ref, cum, s_sub), np.stack([-np.sin(h), np.cos(h)], axis=-1))
@@ -228,7 +237,7 @@ def _road(
     left_edge = n_bwd * w + bike_w + shoulder
     # the drivable area runs 2 m past the map-edge ends, so that lane ends lie inside it
     s_a, s_b = (0.0 if mouth else -2.0), cum[-1] + 2.0
-    coarse = pl.at_distance(ref, cum, np.linspace(s_a, s_b, int(np.ceil((s_b - s_a) / 5.0)) + 1))
+    coarse = pl.at_distance(ref, cum, pl.linspace(s_a, s_b, int(np.ceil((s_b - s_a) / 5.0)) + 1))
     net.drivable.append(
         np.concatenate([pl.offset(coarse, -right_edge), pl.offset(coarse, left_edge)[::-1]])
     )

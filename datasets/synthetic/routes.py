@@ -74,17 +74,58 @@ def build_path(
     lane_change_p: float = 0.0,
     max_length: float = MAX_PATH,
 ) -> Path:
-    """Walk the lane graph from `start_lane` and return the sampled `Path`."""
+    """Walk the lane graph from `start_lane` and return the sampled `Path`.
+
+    The walk draws from `rng` exactly as it always did; the geometry of a route without a lane
+    change depends on its lane sequence only, so it is computed once per network and sequence
+    (`RoadNetwork.path_cache`) and shared by the agents that drive the same route.
+    """
+    lanes = net.lanes
+    seq: list[int] = []
+    blend: tuple[int, float, float] | None = None  # (index in seq, f0, dur) of a lane change
+    total = 0.0
+    lane_id: int | None = start_lane
+    changed = False
+    while lane_id is not None and total < max_length:
+        lane = lanes[lane_id]
+        length = float(net.lane_cum(lane_id)[-1])
+        target = _change_target(net, lane_id, rng, lane_change_p, length) if not changed else None
+        seq.append(lane_id)
+        if target is not None:
+            dur = min(length - 6.0, float(rng.uniform(22.0, 38.0))) / length
+            f0 = float(rng.uniform(0.05, max(0.05, 0.95 - dur)))
+            blend = (len(seq) - 1, f0, dur)
+            seq.append(target)
+            lane_id, changed = target, True
+            lane = lanes[target]
+        total += length
+        succ = lane.successors
+        lane_id = int(succ[int(rng.integers(len(succ)))]) if succ else None
+    if blend is not None:
+        return _path_geometry(net, seq, blend)
+    key = tuple(seq)
+    cache = net.path_cache
+    path = cache.get(key)
+    if path is None:
+        path = cache[key] = _path_geometry(net, seq, None)
+    return path
+
+
+def _path_geometry(
+    net: RoadNetwork, seq: list[int], blend: tuple[int, float, float] | None
+) -> Path:
+    """The `Path` along the lane sequence `seq`; ``blend = (k, f0, dur)``: ``seq[k]`` blends into
+    ``seq[k + 1]`` (a lane change within that piece) between fractions ``f0`` and ``f0 + dur``."""
     pieces: list[np.ndarray] = []
     lane_ids: list[int] = []
     enter: list[float] = []
     origin: list[float] = []
     total = 0.0
-    lane_id: int | None = start_lane
-    changed = False
     stop_s, control, phase = np.inf, "none", 0
     junction_s, options, turn = np.inf, 1, "NONE"
-    while lane_id is not None and total < max_length:
+    k = 0
+    while k < len(seq):
+        lane_id = seq[k]
         lane = net.lanes[lane_id]
         line = lane.centerline
         length = float(net.lane_cum(lane_id)[-1])
@@ -92,22 +133,21 @@ def build_path(
             stop_s, control, phase = total + lane.stop_s, lane.control, lane.phase
         if lane.is_intersection and np.isinf(junction_s):
             junction_s, turn = total, lane.turn_direction
-        target = _change_target(net, lane_id, rng, lane_change_p, length) if not changed else None
-        if target is not None:
+        if blend is not None and blend[0] == k:
+            _, f0, dur = blend
+            target = seq[k + 1]
             other = net.lanes[target].centerline
-            f = np.linspace(0.0, 1.0, len(line))
-            dur = min(length - 6.0, float(rng.uniform(22.0, 38.0))) / length
-            f0 = float(rng.uniform(0.05, max(0.05, 0.95 - dur)))
+            f = pl.linspace(0.0, 1.0, len(line))
             u = np.clip((f - f0) / dur, 0.0, 1.0)
             w = u * u * (3.0 - 2.0 * u)
             line = (1.0 - w)[:, None] * line + w[:, None] * other
             lane_ids += [lane_id, target]
             enter += [total, total + (f0 + 0.5 * dur) * length]
             origin += [total, total]
-            lane_id, changed = target, True
             lane = net.lanes[target]
             if lane.stop_s is not None and np.isinf(stop_s):
                 stop_s, control, phase = total + lane.stop_s, lane.control, lane.phase
+            k += 1
         else:
             lane_ids.append(lane_id)
             enter.append(total)
@@ -115,17 +155,14 @@ def build_path(
         pieces.append(line if not pieces else line[1:])
         total += length
         succ = lane.successors
-        if not succ:
-            lane_id = None
-        else:
-            if len(succ) > 1 and np.isinf(junction_s):
-                options = len(succ)
-            lane_id = int(succ[int(rng.integers(len(succ)))])
+        if len(succ) > 1 and np.isinf(junction_s):
+            options = len(succ)
+        k += 1
     raw = np.concatenate(pieces)
     points = pl.resample(raw, PATH_SPACING)
     cum = pl.arclength(points)
-    heading = np.unwrap(pl.headings(points))
-    kappa = pl.moving_average(np.gradient(heading) / np.maximum(np.gradient(cum), 1e-6), 5)
+    heading = pl.unwrap(pl.headings(points))
+    kappa = pl.moving_average(pl.gradient(heading) / np.maximum(pl.gradient(cum), 1e-6), 5)
     # the resampled path is a little shorter than the sum of lane lengths: rescale arc lengths
     scale = cum[-1] / max(total, 1e-6)
     return Path(

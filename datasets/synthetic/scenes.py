@@ -24,8 +24,10 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from trajbench.datasets.synthetic import motion
+from trajbench.datasets.synthetic import polylines as pl
+from trajbench.datasets.synthetic.draws import Choice
 from trajbench.datasets.synthetic.network import RoadNetwork
-from trajbench.datasets.synthetic.population import Candidates, populate
+from trajbench.datasets.synthetic.population import Candidates, populate_steps
 
 WARMUP = 30
 DYNAMIC = ("vehicle", "pedestrian", "motorcyclist", "cyclist", "bus")
@@ -107,8 +109,15 @@ def make_scene(
     rng: np.random.Generator, net: RoadNetwork, spec: SceneSpec, attempts: int = 4
 ) -> SynthScene | None:
     """Draw a scenario on `net`; None when no valid focal / ego pair came up in `attempts`."""
+    return motion.run(make_scene_steps(rng, net, spec, attempts))
+
+
+def make_scene_steps(
+    rng: np.random.Generator, net: RoadNetwork, spec: SceneSpec, attempts: int = 4
+) -> motion.Steps[SynthScene | None]:
+    """`make_scene` as `motion.Steps` (see `population.populate_steps`)."""
     for _ in range(attempts):
-        scene = _attempt(rng, net, spec)
+        scene = yield from _attempt(rng, net, spec)
         if scene is not None:
             return scene
     return None
@@ -123,9 +132,11 @@ def _sim_times(rng: np.random.Generator, spec: SceneSpec) -> np.ndarray:
     return t - t[WARMUP]
 
 
-def _attempt(rng: np.random.Generator, net: RoadNetwork, spec: SceneSpec) -> SynthScene | None:
+def _attempt(
+    rng: np.random.Generator, net: RoadNetwork, spec: SceneSpec
+) -> motion.Steps[SynthScene | None]:
     times = _sim_times(rng, spec)
-    cand = populate(rng, net, times, WARMUP, spec.bikes)
+    cand = yield from populate_steps(rng, net, times, WARMUP, spec.bikes)
     cand = _subset(cand, _collision_free(rng, cand))
     window = times[WARMUP:]
     focal, mode = _pick_focal(rng, cand, net, spec)
@@ -178,40 +189,72 @@ def _subset(c: Candidates, keep: np.ndarray) -> Candidates:
     )
 
 
-def _circles(c: Candidates, i: int, ts: np.ndarray) -> tuple[np.ndarray, float]:
-    """Centres ``[K, len(ts), 2]`` and radius of the circles covering object `i`'s footprint."""
-    length, width = float(c.length[i]), float(c.width[i])
-    k = max(1, int(np.ceil(length / width)))
-    offs = np.linspace(-(length - width) / 2, (length - width) / 2, k)
-    h = c.tangent[i, ts]
-    d = np.stack([np.cos(h), np.sin(h)], axis=-1)
-    return c.positions[i, ts][None] + offs[:, None, None] * d[None], 0.5 * width
+def _collisions(c: Candidates) -> np.ndarray:
+    """Bool ``[M, M]``: which pairs of objects ever overlap (footprints as rows of circles).
+
+    Two objects overlap at a step where both are present, their centres are closer than half
+    their lengths summed + 0.3 m, and two of their circles (``ceil(length / width)`` circles of
+    diameter ``width`` along the heading) intersect by more than 0.1 m. Only pairs whose
+    bounding boxes (over their present steps) come within that reach + 1 m can be close; the
+    distances of those pairs and of their circles are computed for all of them at once.
+    """
+    m = len(c.types)
+    collide = np.zeros((m, m), dtype=bool)
+    if m < 2:
+        return collide
+    x, y, pres = c.positions[..., 0], c.positions[..., 1], c.present
+    reach = 0.5 * (c.length[:, None] + c.length[None, :]) + 0.3
+    xmin, xmax = np.where(pres, x, np.inf).min(axis=1), np.where(pres, x, -np.inf).max(axis=1)
+    ymin, ymax = np.where(pres, y, np.inf).min(axis=1), np.where(pres, y, -np.inf).max(axis=1)
+    gap_x = np.maximum(xmin[None, :] - xmax[:, None], xmin[:, None] - xmax[None, :])
+    gap_y = np.maximum(ymin[None, :] - ymax[:, None], ymin[:, None] - ymax[None, :])
+    pa, pb = np.nonzero(np.triu((gap_x < reach + 1.0) & (gap_y < reach + 1.0), 1))
+    if len(pa):
+        d = np.hypot(x[pb] - x[pa], y[pb] - y[pa])
+        close = (d < reach[pa, pb][:, None]) & pres[pa] & pres[pb]
+        near = close.any(axis=1)
+        pa, pb, close = pa[near], pb[near], close[near]
+    if not len(pa):
+        return collide
+    # circle centres [M, K, T] (K: the most circles of any object; unused slots masked below)
+    k = np.maximum(1, np.ceil(c.length / c.width).astype(np.int64))
+    k_max = int(k.max())
+    offs = np.zeros((m, k_max))
+    offs[:, 0] = -(c.length - c.width) / 2  # objects of one circle: linspace's single point
+    for i in np.flatnonzero(k > 1):
+        length, width = float(c.length[i]), float(c.width[i])
+        offs[i, : k[i]] = pl.linspace(-(length - width) / 2, (length - width) / 2, int(k[i]))
+    cx = x[:, None, :] + offs[:, :, None] * np.cos(c.tangent)[:, None, :]
+    cy = y[:, None, :] + offs[:, :, None] * np.sin(c.tangent)[:, None, :]
+    pair, ts = np.nonzero(close)  # every (close pair, step)
+    ea, eb = pa[pair], pb[pair]
+    ax, ay, bx, by = cx[ea, :, ts], cy[ea, :, ts], cx[eb, :, ts], cy[eb, :, ts]  # [E, K]
+    dist = np.hypot(ax[:, :, None] - bx[:, None, :], ay[:, :, None] - by[:, None, :])
+    radius = 0.5 * c.width
+    slot = np.arange(k_max)
+    used = (slot[None, :, None] < k[ea][:, None, None]) & (
+        slot[None, None, :] < k[eb][:, None, None]
+    )
+    hit = ((dist < (radius[ea] + radius[eb] - 0.1)[:, None, None]) & used).any(axis=(1, 2))
+    overlap = np.zeros(len(pa), dtype=bool)
+    overlap[pair[hit]] = True
+    collide[pa[overlap], pb[overlap]] = True
+    collide[pb[overlap], pa[overlap]] = True
+    return collide
 
 
 def _collision_free(rng: np.random.Generator, c: Candidates) -> np.ndarray:
     """Bool ``[M]``: a greedy maximal set of objects whose footprints never overlap."""
     m = len(c.types)
-    pos, pres = c.positions, c.present
-    reach = 0.5 * (c.length[:, None] + c.length[None, :]) + 0.3
-    collide = np.zeros((m, m), dtype=bool)
-    for a in range(m - 1):
-        d = np.hypot(*(pos[a + 1 :] - pos[a][None]).transpose(2, 0, 1))
-        close = (d < reach[a, a + 1 :, None]) & pres[a][None] & pres[a + 1 :]
-        for j in np.flatnonzero(close.any(axis=1)):
-            b = a + 1 + int(j)
-            ts = np.flatnonzero(close[j])
-            ca, ra = _circles(c, a, ts)
-            cb, rb = _circles(c, b, ts)
-            dist = np.hypot(*(ca[:, None] - cb[None]).transpose(3, 0, 1, 2))
-            if (dist < ra + rb - 0.1).any():
-                collide[a, b] = collide[b, a] = True
+    collide = _collisions(c)
     rank = {"road": 0, "parked": 1, "ped": 2, "static": 3}
     order = np.lexsort((rng.random(m), np.array([rank[k] for k in c.kinds], dtype=np.int64)))
-    keep = np.zeros(m, dtype=bool)
-    for i in order:
-        if not (collide[i] & keep).any():
+    others = [np.flatnonzero(row).tolist() for row in collide]
+    keep = [False] * m
+    for i in order.tolist():
+        if not any(keep[j] for j in others[i]):
             keep[i] = True
-    return keep
+    return np.array(keep, dtype=bool)
 
 
 def _speeds(c: Candidates, window: np.ndarray) -> np.ndarray:
@@ -349,22 +392,32 @@ def _visibility(
     m, t = vis.shape
     valid = np.zeros_like(vis)
     lo_len = spec.min_track_steps
+    # every run of visible steps [start, end) of every track, in row-major order
+    edges = np.diff(np.pad(vis.astype(np.int8), ((0, 0), (1, 1))), axis=1)
+    rows, starts = np.nonzero(edges == 1)
+    ends = np.nonzero(edges == -1)[1]
+    # each track's longest run, the first one of that length (by row, length down, start up)
+    order = np.lexsort((starts, starts - ends, rows))
+    first = order[np.flatnonzero(np.diff(rows[order], prepend=-1))]
+    runs = zip(starts[first].tolist(), ends[first].tolist(), strict=True)
+    longest = dict(zip(rows[first].tolist(), runs, strict=True))
     for i in range(m):
         if i in (focal, av):
             valid[i] = True
             continue
-        edges = np.diff(np.concatenate([[0], vis[i].astype(np.int8), [0]]))
-        starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
-        if not len(starts):
+        if i not in longest:
             continue
-        j = int(np.argmax(ends - starts))
-        a, b = int(starts[j]), int(ends[j])
+        a, b = longest[i]
         if b - a > lo_len + 5 and rng.random() < 0.15:  # occlusion: keep a random sub-window
             n = int(rng.integers(lo_len, b - a))
             a = a + int(rng.integers(0, b - a - n + 1))
             b = a + n
         valid[i, a:b] = True
     return valid
+
+
+#: how many dynamic fully observed tracks (besides the focal one) are scored
+_SCORED = Choice(range(6), [0.25, 0.25, 0.2, 0.15, 0.1, 0.05])
 
 
 def _categories(
@@ -375,7 +428,7 @@ def _categories(
     dyn = np.array([t in DYNAMIC for t in c.types]) & full
     dyn[[focal, av]] = False
     pool = np.flatnonzero(dyn)
-    k = min(len(pool), int(rng.choice(6, p=[0.25, 0.25, 0.2, 0.15, 0.1, 0.05])))
+    k = min(len(pool), _SCORED(rng))
     if k:
         moving = np.array([kind == "road" or kind == "ped" for kind in c.kinds])[pool]
         w = np.where(moving, 3.0, 1.0)
