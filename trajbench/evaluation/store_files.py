@@ -61,8 +61,8 @@ COORDINATES = ("float32", "float64")
 ROW_GROUP_SCENARIOS = 256
 #: scenarios per chunk that score / ensemble / submit hold at a time (per member)
 CHUNK_SCENARIOS = 512
-#: rows per record batch pulled from a file (the cursor's read step)
-READ_BATCH_ROWS = 1 << 14
+#: rows per record batch pulled from a file (the cursor's read step, within one row group)
+READ_BATCH_ROWS = 4096
 
 
 class ScenarioSource(Protocol):
@@ -293,9 +293,12 @@ class StoreReader:
         return np.unique(np.concatenate(parts)) if parts else np.zeros(0, dtype=str)
 
     def tables(self) -> Iterator[pa.Table]:
-        """The file's rows as tables of at most `READ_BATCH_ROWS` rows, in file order."""
-        for batch in self._file.iter_batches(batch_size=READ_BATCH_ROWS):
-            yield pa.Table.from_batches([batch])
+        """The file's rows as tables of at most `READ_BATCH_ROWS` rows, in file order, read one
+        row group at a time (a batch never spans two row groups, so a version-2 file is held
+        at most one row group of 256 scenarios at a time)."""
+        for group in range(self._file.metadata.num_row_groups):
+            for batch in self._file.iter_batches(batch_size=READ_BATCH_ROWS, row_groups=[group]):
+                yield pa.Table.from_batches([batch])
 
     def to_store(self, table: pa.Table) -> PredictionStore:
         """Rows of this file (an Arrow table of its columns) as a `PredictionStore`."""

@@ -28,8 +28,8 @@ from trajbench.evaluation.store import pair_codes
 from trajbench.submission.check import HORIZON
 from trajbench.submission.problems import Problem, raise_if_any
 
-#: rows per record batch pulled from a sorted file
-READ_ROWS = 1 << 15
+#: rows (worlds) per record batch pulled from a sorted file, within one row group
+READ_ROWS = 1 << 13
 
 
 @dataclass(frozen=True)
@@ -84,9 +84,10 @@ def _sorted(pf: pq.ParquetFile) -> bool:
 def _tables(pf: pq.ParquetFile, chunk_scenarios: int) -> Iterator[pa.Table]:
     """Tables of `chunk_scenarios` whole scenarios each, ascending."""
     columns = list(SUBMISSION_COL_NAMES)
-    if _sorted(pf):
-        batches: Iterator[pa.Table] = (pa.Table.from_batches([b]) for b in pf.iter_batches(
-            batch_size=READ_ROWS, columns=columns))
+    if _sorted(pf):  # one row group at a time, batches within it
+        batches: Iterator[pa.Table] = (
+            pa.Table.from_batches([b]) for g in range(pf.metadata.num_row_groups)
+            for b in pf.iter_batches(batch_size=READ_ROWS, row_groups=[g], columns=columns))
     else:  # read whole, stable sort by scenario (worlds keep their file order)
         whole = pf.read(columns=columns)
         order = np.argsort(_ids(whole.column("scenario_id")), kind="stable")
