@@ -129,3 +129,19 @@ def check_fields(cls: type, values: Mapping[str, Any], flag: str = "--set",
                 f"{type(value).__name__}; {valid}")
         out[key] = converted
     return out
+
+
+def check_count(flag: str, value: int | None, minimum: int = 1) -> int | None:
+    """`value` when it is None or an integer >= `minimum`, else a ValueError naming `flag`
+    (``--limit -1`` would otherwise drop the last scenario, Python slicing)."""
+    if value is not None and (isinstance(value, bool) or not isinstance(value, int)
+                              or value < minimum):
+        raise ValueError(f"{flag} {value!r}: must be an integer >= {minimum}")
+    return value
+
+
+def first_line(exc: BaseException, fallback: str = "") -> str:
+    """The first line of `exc`'s message (`fallback` when it has none): what a one-line
+    report of a failure shows."""
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else fallback

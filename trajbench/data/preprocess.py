@@ -43,6 +43,7 @@ from tqdm.auto import tqdm
 
 import trajbench
 from trajbench.adapter import DatasetAdapter, DatasetConfigError
+from trajbench.config_fields import check_count
 from trajbench.data.cache import (
     cache_version,
     code_version,
@@ -408,9 +409,7 @@ def preprocess(
     t0 = time.perf_counter()
     for flag, value in (("--shard-size", shard_size), ("--workers", workers), ("--limit", limit),
                         ("--max-agents", max_agents), ("--max-lanes", max_lanes)):
-        if value is not None and (isinstance(value, bool) or not isinstance(value, int)
-                                  or value < 1):
-            raise ValueError(f"{flag} {value!r}: must be an integer >= 1")
+        check_count(flag, value)
     name = dataset_name or adapter.name
     files = [str(p) for p in adapter.scenario_files(Path(root), split)]
     config = config or FeatureConfig.for_dataset(adapter.data_format(Path(root), split))

@@ -49,6 +49,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from trajbench.config_fields import first_line
 from trajbench.data.batch import SceneDataset
 from trajbench.engine import data as D
 from trajbench.engine import distributed as dist
@@ -582,7 +583,7 @@ def out_of_memory(ctx: TrainContext, state: TrainState, epoch: int,
     what to change, and where the run resumes (the checkpoints are written whole, at epoch
     ends, so the last one is safe)."""
     spec, info = ctx.spec, ctx.info
-    first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    first = first_line(exc, type(exc).__name__)
     fixes = []
     config = spec.predictor_config or {}
     if "checkpoint_fusion" in config and not config["checkpoint_fusion"]:

@@ -26,6 +26,7 @@ from tensordict import TensorDict
 from tqdm import tqdm
 
 from trajbench.adapter import DatasetAdapter
+from trajbench.config_fields import first_line
 from trajbench.data.batch import SceneDataset, collate_scenes
 from trajbench.engine.data import default_workers, loader, prepare_split, to_device
 from trajbench.evaluation.ground_truth import ground_truth_chunks
@@ -146,7 +147,7 @@ def predicted_parts(
                         raise
                     except Exception as exc:  # noqa: BLE001
                         meta = single["meta"][0]
-                        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+                        first = first_line(exc)
                         reason = (f"predictor {provenance.predictor!r} raised "
                                   f"{type(exc).__name__}: {first}")
                         failed.append({"source": str(meta.get("source") or meta["scenario_id"]),

@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from trajbench.config_fields import check_count
 from trajbench.precision import PRECISIONS
 
 #: mirror augmentation modes (None: no augmentation)
@@ -57,15 +58,6 @@ def check_workers(workers: int | None) -> int | None:
         raise ValueError(f"--workers {workers!r}: a number of processes >= 0 (0 loads in the "
                          "main process), or leave it out for the device's default")
     return workers
-
-
-def check_count(flag: str, value: int | None, minimum: int = 1) -> int | None:
-    """`value` when it is None or an integer >= `minimum`, else a ValueError naming `flag`
-    (``--limit -1`` would otherwise drop the last scenario, Python slicing)."""
-    if value is not None and (isinstance(value, bool) or not isinstance(value, int)
-                              or value < minimum):
-        raise ValueError(f"{flag} {value!r}: must be an integer >= {minimum}")
-    return value
 
 
 def _check_precision(precision: str) -> None:

@@ -66,6 +66,7 @@ from typing import Any, cast
 
 import torch
 
+from trajbench.config_fields import first_line
 from trajbench.evaluation.results import restore_non_finite
 from trajbench.forecast import Predictor
 from trajbench.io import atomic_write_text, replace_from_temp, stable_digest
@@ -508,7 +509,7 @@ def load_model(run_dir: str | Path, checkpoint: str | Path = "best",
     try:
         model.load_state_dict(state["model"])
     except (RuntimeError, TypeError, AttributeError) as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        first = first_line(exc, type(exc).__name__)
         if overrides:
             keys = ", ".join(f"--set {k}" for k in overrides)
             raise ValueError(f"{keys}: changes the trained parameters of {run_dir} ({first}); "
