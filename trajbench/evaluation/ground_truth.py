@@ -171,6 +171,17 @@ def _load_scenes(adapter: DatasetAdapter, files: Sequence[Path], split: str, tra
         bar.close()
 
 
+def _joined(parts: Sequence[GroundTruth], adapter: DatasetAdapter, root: str | Path,
+            split: str) -> GroundTruth:
+    """The scenes' ground truths as one (empty without scenes); their horizons must agree."""
+    if not parts:
+        return _empty_ground_truth(adapter.future_steps, adapter.observed_steps)
+    steps = {p.num_steps for p in parts}
+    if len(steps) > 1:
+        raise ValueError(f"{root}/{split}: scenarios have different future lengths {steps}")
+    return GroundTruth.concat(parts)
+
+
 def scenario_file_map(adapter: DatasetAdapter, root: str | Path, split: str) -> dict[str, Path]:
     """``{scenario id: file}`` of every file of `split` (``adapter.scenario_id``: no load for
     adapters whose file names carry the id, one load per file for the others)."""
@@ -205,14 +216,7 @@ def ground_truth_chunks(
             failures: list[dict[str, str]] = []
             _load_scenes(adapter, paths, split, tracks, set(wanted), progress, parts, failures,
                          bar)
-            if not parts:
-                yield _empty_ground_truth(adapter.future_steps, adapter.observed_steps), failures
-                continue
-            steps = {p.num_steps for p in parts}
-            if len(steps) > 1:
-                raise ValueError(f"{root}/{split}: scenarios have different future lengths "
-                                 f"{steps}")
-            yield GroundTruth.concat(parts), failures
+            yield _joined(parts, adapter, root, split), failures
 
 
 def load_ground_truth(
@@ -247,12 +251,7 @@ def load_ground_truth(
         # the adapter names a file's scenario without loading it: read only the wanted files
         files = [f for f in files if adapter.scenario_id(Path(f), split) in wanted]
     _load_scenes(adapter, files, split, tracks, wanted, progress, parts, failures)
-    if not parts:
-        return _empty_ground_truth(adapter.future_steps, adapter.observed_steps), failures
-    steps = {p.num_steps for p in parts}
-    if len(steps) > 1:
-        raise ValueError(f"{root}/{split}: scenarios have different future lengths {steps}")
-    return GroundTruth.concat(parts), failures
+    return _joined(parts, adapter, root, split), failures
 
 
 __all__ = ["TRACKS", "GroundTruth", "category_mask", "ground_truth_chunks", "load_ground_truth",

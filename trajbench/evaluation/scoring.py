@@ -590,8 +590,7 @@ class Coverage:
 
 def split_scenarios(adapter: DatasetAdapter, root: str | Path, split: str) -> np.ndarray:
     """Sorted unique scenario ids of `split` under `root` (``adapter.scenario_id`` of each file)."""
-    files = adapter.scenario_files(Path(root), split)
-    return np.unique(np.array([adapter.scenario_id(Path(f), split) for f in files], dtype=str))
+    return np.unique(np.array(list(scenario_file_map(adapter, root, split)), dtype=str))
 
 
 def default_protocol(adapter: DatasetAdapter, root: str | Path, split: str) -> str:

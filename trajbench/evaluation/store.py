@@ -406,9 +406,7 @@ class PredictionStore(TrackRows):
 
     def to_arrow(self, coordinates: str = DEFAULT_COORDINATES) -> pa.Table:
         """The store as an Arrow table with the ``trajbench`` schema metadata (version 2)."""
-        k, t = self.num_modes, self.num_steps
-        meta = {"format": FORMAT, "version": VERSION, "K": k, "T": t,
-                "coordinates": coordinates, "provenance": self.provenance.to_dict()}
+        meta = store_metadata(self.num_modes, self.num_steps, coordinates, self.provenance)
         return store_table(self, coordinates).replace_schema_metadata(
             {METADATA_KEY: json.dumps(meta).encode()})
 
@@ -441,6 +439,20 @@ class PredictionStore(TrackRows):
         from trajbench.evaluation.store_files import MemoryCursor
 
         return MemoryCursor(self)
+
+
+def store_metadata(num_modes: int, num_steps: int, coordinates: str,
+                   provenance: Provenance) -> dict[str, Any]:
+    """The ``trajbench`` metadata of a store file (version `VERSION`)."""
+    return {"format": FORMAT, "version": VERSION, "K": num_modes, "T": num_steps,
+            "coordinates": coordinates, "provenance": provenance.to_dict()}
+
+
+def scenario_starts(scenario_ids: np.ndarray) -> np.ndarray:
+    """``[S]`` the first row of each scenario of rows grouped by scenario (ids contiguous)."""
+    if not len(scenario_ids):
+        return np.zeros(0, dtype=np.int64)
+    return np.flatnonzero(np.r_[True, scenario_ids[1:] != scenario_ids[:-1]])
 
 
 def arrow_schema(num_modes: int, num_steps: int, coordinates: str) -> pa.Schema:
@@ -542,6 +554,8 @@ __all__ = [
     "pair_codes",
     "row_keys",
     "scenario_slots",
+    "scenario_starts",
     "store_from_table",
+    "store_metadata",
     "store_table",
 ]

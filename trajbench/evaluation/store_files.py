@@ -33,7 +33,7 @@ the next N scenarios), which is how `score`, `ensemble` and `submit` read member
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -50,7 +50,9 @@ from trajbench.evaluation.store import (
     Provenance,
     StoreError,
     arrow_schema,
+    scenario_starts,
     store_from_table,
+    store_metadata,
     store_table,
 )
 from trajbench.io import AtomicParquetWriter
@@ -164,7 +166,7 @@ class StoreWriter:
         if not self._buffer:
             return
         ids = np.concatenate(self._buffer_ids)
-        starts = np.flatnonzero(np.r_[True, ids[1:] != ids[:-1]])  # first row of each scenario
+        starts = scenario_starts(ids)
         if not final and len(starts) < self.row_group_scenarios:
             return
         table = pa.concat_tables(self._buffer)
@@ -191,9 +193,8 @@ class StoreWriter:
         except BaseException:
             self.abort()
             raise
-        prov = provenance or self.provenance
-        meta = {"format": FORMAT, "version": VERSION, "K": self.num_modes, "T": self.num_steps,
-                "coordinates": self.coordinates, "provenance": prov.to_dict()}
+        meta = store_metadata(self.num_modes, self.num_steps, self.coordinates,
+                              provenance or self.provenance)
         return self._file.close({METADATA_KEY.decode(): json.dumps(meta)})
 
     def abort(self) -> None:
@@ -326,21 +327,26 @@ class StoreReader:
             yield part
 
 
-class FileCursor:
-    """A forward walk over a store file in scenario order, holding one read step ahead.
+class TableCursor:
+    """A forward walk over Arrow tables whose ``scenario_id`` column ascends (each scenario's
+    rows contiguous), holding one read step ahead; the shared core of `FileCursor` and the AV2
+    submission reader (`trajbench.submission.av2_chunks`).
 
-    Checks that the file is sorted by scenario (a `StoreError` naming it otherwise)."""
+    `tables`: the read steps, in order; `empty`: the table returned when nothing was read;
+    `unsorted`: the exception to raise when the ids descend somewhere."""
 
-    def __init__(self, reader: StoreReader) -> None:
-        self.reader = reader
-        self._tables = reader.tables()
+    def __init__(self, tables: Iterator[pa.Table], empty: pa.Table,
+                 unsorted: Callable[[], Exception]) -> None:
+        self._tables = tables
+        self._empty = empty
+        self._unsorted = unsorted
         self._buffer: pa.Table | None = None
         self._ids = np.zeros(0, dtype=str)
         self._done = False
         self._last: str | None = None
 
     def _pull(self) -> bool:
-        """Read one more step into the buffer; False at the end of the file."""
+        """Read one more step into the buffer; False at the end."""
         if self._done:
             return False
         table = next(self._tables, None)
@@ -350,30 +356,27 @@ class FileCursor:
         ids = table.column("scenario_id").to_numpy(zero_copy_only=False).astype(str)
         if len(ids) and ((self._last is not None and ids[0] < self._last)
                          or np.any(ids[1:] < ids[:-1])):
-            raise StoreError(f"{self.reader.path}: rows are not sorted by scenario id (not "
-                             f"written by trajbench?); read it whole with "
-                             f"PredictionStore.read and write it again")
+            raise self._unsorted()
         if len(ids):
             self._last = str(ids[-1])
         self._buffer = table if self._buffer is None else pa.concat_tables([self._buffer, table])
         self._ids = np.concatenate([self._ids, ids])
         return True
 
-    def _take(self, rows: int) -> PredictionStore:
+    def _take(self, rows: int) -> pa.Table:
         if self._buffer is None:
-            table = self.reader.schema.empty_table()
-        else:
-            table, self._buffer = self._buffer.slice(0, rows), self._buffer.slice(rows)
+            return self._empty
+        table, self._buffer = self._buffer.slice(0, rows), self._buffer.slice(rows)
         self._ids = self._ids[rows:]
-        return self.reader.to_store(table)
+        return table
 
-    def through(self, last_scenario: str) -> PredictionStore:
+    def through(self, last_scenario: str) -> pa.Table:
         """Every remaining row whose scenario id is <= `last_scenario`."""
         while (not len(self._ids) or self._ids[-1] <= last_scenario) and self._pull():
             pass
         return self._take(int(np.searchsorted(self._ids, last_scenario, side="right")))
 
-    def next_chunk(self, scenarios: int) -> PredictionStore | None:
+    def next_chunk(self, scenarios: int) -> pa.Table | None:
         """The next `scenarios` whole scenarios (fewer at the end); None when nothing is left."""
         if scenarios < 1:
             raise ValueError(f"scenarios per chunk must be >= 1, got {scenarios}")
@@ -386,16 +389,40 @@ class FileCursor:
 
     def _distinct_beyond(self, scenarios: int) -> int | None:
         """Row where scenario number `scenarios` + 1 of the buffer starts (None: not there)."""
-        if not len(self._ids):
-            return None
-        starts = np.flatnonzero(np.r_[True, self._ids[1:] != self._ids[:-1]])
+        starts = scenario_starts(self._ids)
         return int(starts[scenarios]) if len(starts) > scenarios else None
 
-    def rest(self) -> PredictionStore:
+    def rest(self) -> pa.Table:
         """Every remaining row."""
         while self._pull():
             pass
         return self._take(len(self._ids))
+
+
+class FileCursor:
+    """A forward walk over a store file in scenario order (`TableCursor` over
+    `StoreReader.tables`, each step read as a `PredictionStore`).
+
+    Checks that the file is sorted by scenario (a `StoreError` naming it otherwise)."""
+
+    def __init__(self, reader: StoreReader) -> None:
+        self.reader = reader
+        self._tables = TableCursor(reader.tables(), reader.schema.empty_table(), lambda: StoreError(
+            f"{reader.path}: rows are not sorted by scenario id (not written by trajbench?); "
+            f"read it whole with PredictionStore.read and write it again"))
+
+    def through(self, last_scenario: str) -> PredictionStore:
+        """Every remaining row whose scenario id is <= `last_scenario`."""
+        return self.reader.to_store(self._tables.through(last_scenario))
+
+    def next_chunk(self, scenarios: int) -> PredictionStore | None:
+        """The next `scenarios` whole scenarios (fewer at the end); None when nothing is left."""
+        table = self._tables.next_chunk(scenarios)
+        return None if table is None else self.reader.to_store(table)
+
+    def rest(self) -> PredictionStore:
+        """Every remaining row."""
+        return self.reader.to_store(self._tables.rest())
 
 
 class MemoryCursor:
@@ -420,7 +447,7 @@ class MemoryCursor:
         ids = self.store.scenario_ids[self._pos:]
         if not len(ids):
             return None
-        starts = np.flatnonzero(np.r_[True, ids[1:] != ids[:-1]])
+        starts = scenario_starts(ids)
         end = self._pos + int(starts[scenarios]) if len(starts) > scenarios else len(self.store)
         return self._take(end)
 
@@ -447,6 +474,7 @@ __all__ = [
     "ScenarioSource",
     "StoreReader",
     "StoreWriter",
+    "TableCursor",
     "check_coordinates",
     "open_store",
 ]

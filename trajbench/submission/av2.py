@@ -159,6 +159,25 @@ def write_av2(store: PredictionStore, plan: SubmissionPlan, out: str | Path,
     return list(plan.notes) + tie_notes(writer.ties, plan.multi_world, tie_break)
 
 
+def submission_trajectories(path: Path, table: pa.Table, sids: list, tids: list) -> np.ndarray:
+    """``[rows, 60, 2]`` float64 city-frame trajectories of an AV2 submission table; a row
+    whose x or y list is not 60 steps long is a `SubmissionError` naming scenario and track
+    (`sids` / `tids`: the table's ids, for the message)."""
+    steps = HORIZON["av2"]
+    coords = []
+    bad = np.zeros(len(sids), dtype=bool)
+    for name in ("predicted_trajectory_x", "predicted_trajectory_y"):
+        col = table.column(name).combine_chunks()
+        lens = pc.fill_null(pc.list_value_length(col), 0).to_numpy(zero_copy_only=False)
+        bad |= lens != steps
+        coords.append(col)
+    problems = [Problem(str(s), str(t), f"trajectories must have {steps} steps")
+                for s, t in dict.fromkeys((sids[i], tids[i]) for i in np.flatnonzero(bad).tolist())]
+    raise_if_any(str(path), problems)
+    return np.stack([c.flatten().to_numpy(zero_copy_only=False).astype(np.float64).reshape(
+        len(sids), steps) for c in coords], axis=-1)
+
+
 def read_av2(path: str | Path) -> Predictions:
     """Read an AV2 challenge parquet **in file row order** (worlds as written).
 
@@ -179,20 +198,8 @@ def read_av2(path: str | Path) -> Predictions:
     sids = table.column("scenario_id").to_pylist()
     tids = table.column("track_id").to_pylist()
     probs = table.column("probability").to_numpy().astype(np.float64)
-    steps = HORIZON["av2"]
-    coords = []
-    bad = np.zeros(len(sids), dtype=bool)
-    for name in ("predicted_trajectory_x", "predicted_trajectory_y"):
-        col = table.column(name).combine_chunks()
-        lens = pc.fill_null(pc.list_value_length(col), 0).to_numpy(zero_copy_only=False)
-        bad |= lens != steps
-        coords.append(col)
+    xy = submission_trajectories(path, table, sids, tids)  # [rows, 60, 2]
     problems: list[Problem] = []
-    for s, t in dict.fromkeys((sids[i], tids[i]) for i in np.flatnonzero(bad).tolist()):
-        problems.append(Problem(str(s), str(t), f"trajectories must have {steps} steps"))
-    raise_if_any(str(path), problems)
-    xy = np.stack([c.flatten().to_numpy(zero_copy_only=False).astype(np.float64).reshape(
-        len(sids), steps) for c in coords], axis=-1)  # [rows, 60, 2]
     groups: dict[str, dict[str, list[int]]] = {}
     for i, (s, t) in enumerate(zip(sids, tids, strict=True)):
         groups.setdefault(str(s), {}).setdefault(str(t), []).append(i)

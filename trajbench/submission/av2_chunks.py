@@ -20,12 +20,12 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.compute as pc
 import pyarrow.parquet as pq
 from av2.datasets.motion_forecasting.eval.submission import SUBMISSION_COL_NAMES
 
 from trajbench.evaluation.store import pair_codes
-from trajbench.submission.check import HORIZON
+from trajbench.evaluation.store_files import TableCursor
+from trajbench.submission.av2 import submission_trajectories
 from trajbench.submission.problems import Problem, raise_if_any
 
 #: rows (worlds) per record batch pulled from a sorted file, within one row group
@@ -81,7 +81,7 @@ def _sorted(pf: pq.ParquetFile) -> bool:
     return True
 
 
-def _tables(pf: pq.ParquetFile, chunk_scenarios: int) -> Iterator[pa.Table]:
+def _tables(pf: pq.ParquetFile, path: Path, chunk_scenarios: int) -> Iterator[pa.Table]:
     """Tables of `chunk_scenarios` whole scenarios each, ascending."""
     columns = list(SUBMISSION_COL_NAMES)
     if _sorted(pf):  # one row group at a time, batches within it
@@ -92,54 +92,24 @@ def _tables(pf: pq.ParquetFile, chunk_scenarios: int) -> Iterator[pa.Table]:
         whole = pf.read(columns=columns)
         order = np.argsort(_ids(whole.column("scenario_id")), kind="stable")
         batches = iter([whole.take(pa.array(order))])
-    buffer: pa.Table | None = None
-    ids = np.zeros(0, dtype=str)
-    done = False
-    while not done or (buffer is not None and len(buffer)):
-        if not done:
-            table = next(batches, None)
-            if table is None:
-                done = True
-            else:
-                buffer = table if buffer is None else pa.concat_tables([buffer, table])
-                ids = np.concatenate([ids, _ids(table.column("scenario_id"))])
-        if buffer is None or not len(buffer):
-            continue
-        starts = np.flatnonzero(np.r_[True, ids[1:] != ids[:-1]])
-        if len(starts) > chunk_scenarios:
-            cut = int(starts[chunk_scenarios])
-        elif done:
-            cut = len(ids)
-        else:
-            continue
-        yield buffer.slice(0, cut)
-        buffer, ids = buffer.slice(cut), ids[cut:]
+    cursor = TableCursor(batches, pf.schema_arrow.empty_table(), lambda: ValueError(
+        f"{path}: rows changed order while being read"))
+    while (table := cursor.next_chunk(chunk_scenarios)) is not None:
+        yield table
 
 
 def _rows(path: Path, table: pa.Table) -> Av2Rows:
     """The tracks of one table of whole scenarios (module docstring's checks)."""
-    steps = HORIZON["av2"]
     sids, tids = _ids(table.column("scenario_id")), _ids(table.column("track_id"))
     prob = table.column("probability").to_numpy().astype(np.float64)
+    xy = submission_trajectories(path, table, sids.tolist(), tids.tolist())  # [rows, 60, 2]
     problems: list[Problem] = []
-    coords = []
-    bad = np.zeros(len(sids), dtype=bool)
-    for name in ("predicted_trajectory_x", "predicted_trajectory_y"):
-        col = table.column(name).combine_chunks()
-        lens = pc.fill_null(pc.list_value_length(col), 0).to_numpy(zero_copy_only=False)
-        bad |= lens != steps
-        coords.append(col)
-    for s, t in dict.fromkeys(zip(sids[bad].tolist(), tids[bad].tolist(), strict=True)):
-        problems.append(Problem(s, t, f"trajectories must have {steps} steps"))
-    raise_if_any(str(path), problems)
-    xy = np.stack([c.flatten().to_numpy(zero_copy_only=False).astype(np.float64).reshape(
-        len(sids), steps) for c in coords], axis=-1)  # [rows, 60, 2]
     (codes,) = pair_codes((sids, tids))
     order = np.argsort(codes, kind="stable")  # tracks grouped, worlds in file order
     uniq, first, counts = np.unique(codes[order], return_index=True, return_counts=True)
     rows = order[first]  # the first row of each track
     g_sids, g_tids = sids[rows], tids[rows]
-    s_uniq, s_first, s_inverse = np.unique(g_sids, return_index=True, return_inverse=True)
+    s_uniq, s_inverse = np.unique(g_sids, return_inverse=True)
     k = int(counts[0]) if len(counts) else 0
     if np.any(counts != k):
         g = int(np.flatnonzero(counts != k)[0])
@@ -175,7 +145,7 @@ def av2_chunks(path: str | Path, chunk_scenarios: int) -> Iterator[Av2Rows]:
     (ascending; module docstring). Raises `SubmissionError` / `ValueError` naming the file."""
     path = Path(path)
     pf = _open(path)
-    for table in _tables(pf, chunk_scenarios):
+    for table in _tables(pf, path, chunk_scenarios):
         yield _rows(path, table)
 
 

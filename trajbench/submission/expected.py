@@ -21,6 +21,7 @@ import pyarrow.parquet as pq
 from tqdm import tqdm
 
 from trajbench.adapter import DatasetAdapter
+from trajbench.evaluation.ground_truth import scenario_file_map
 from trajbench.scene import SceneError, TrackCategory
 from trajbench.submission.problems import Problem, raise_if_any
 
@@ -28,9 +29,9 @@ CATEGORY_COLUMNS = ("scenario_id", "track_id", "object_category")
 
 
 def dataset_scenarios(adapter: DatasetAdapter, root: str | Path, split: str) -> dict[str, Path]:
-    """Scenario id -> file of every scenario of `split` under `root` (``adapter.scenario_id``)."""
-    files = adapter.scenario_files(Path(root), split)
-    return {adapter.scenario_id(Path(p), split): Path(p) for p in files}
+    """Scenario id -> file of every scenario of `split` under `root` (``adapter.scenario_id``;
+    `trajbench.evaluation.ground_truth.scenario_file_map`)."""
+    return scenario_file_map(adapter, root, split)
 
 
 @dataclass(frozen=True)
