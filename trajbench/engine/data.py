@@ -24,6 +24,7 @@ from tensordict import TensorDict
 from torch.utils.data import DataLoader
 
 from trajbench.adapter import DatasetAdapter
+from trajbench.config_fields import check_count
 from trajbench.data.batch import SceneDataset, collate_scenes, worker_init_fn
 from trajbench.data.preprocess import PreprocessReport, find_complete_cache, preprocess
 from trajbench.features.config import FeatureConfig
@@ -95,7 +96,8 @@ def prepare_split(adapter: DatasetAdapter, dataset: str, root: str | Path, split
         raise ValueError(f"{root}/{split} holds {data_layout} data but the predictor needs "
                          f"the {layout} layout")
     config = config or FeatureConfig.for_dataset(data_layout)
-    if reuse_full_cache and isinstance(limit, int) and not isinstance(limit, bool) and limit >= 1:
+    if reuse_full_cache and check_count("--limit", limit) is not None:
+        assert limit is not None
         reused = _from_full_cache(adapter, dataset, root, split, cache_root, config, limit,
                                   data_layout)
         if reused is not None:
