@@ -97,6 +97,18 @@ def _check_ensemble_table(result, data, text: str, md: Path) -> None:
         assert noise[m]["gain"] == pytest.approx(ensemble.values[m][0] - single.mean(m))
         assert noise[m]["std"] == pytest.approx(single.std(m))
     assert "## Ensemble gain against seed noise" in text
+    # the verdict is the paired bootstrap of ensemble - members' mean, conditional on the members
+    # (scenes only), the same interval as the ensemble row's Δ vs the single model
+    from trajbench.evaluation.statistics import Bootstrap, compare_rows
+
+    gain = ensemble.vs_reference["min_fde_k6"]
+    assert ensemble.conditional and gain.sources == "scenarios"
+    assert gain.estimate == pytest.approx(noise["min_fde_k6"]["gain"], abs=1e-12)
+    assert gain == compare_rows(ensemble.samples["min_fde_k6"], single.samples["min_fde_k6"],
+                                Bootstrap(gain.scenarios), seed_level=False)
+    assert f"[{gain.low:+.3f}, {gain.high:+.3f}]" in text and "paired bootstrap over the" in text
+    assert data["reference"] == "DGFNet (single model)"
+    assert best.conditional and best.vs_reference["min_fde_k6"].sources == "scenarios"
     assert "## The ensemble's knobs" in text
     assert (md.parent / f"{md.stem}-knobs.png").stat().st_size > 1000
     # AV1-format data: the AV1 h5 is written, read back and scored again; AV2 is refused
@@ -119,6 +131,17 @@ def _check_hard_samples_table(result, data, text: str) -> None:
                 assert cell["own_ranking"] >= cell["ranked_by"] - 1e-12
     assert "## The same subsets ranked by each row's own errors" in text
     assert data["subset_sizes"] == {f"top{p}pct": 1 for p in range(1, 6)}  # ceil(k % of 4)
+    # every row against the ranking row, on each subset's own scenes (here 1 scene: a single
+    # scene's difference, whose interval is a point: the expansion of 1 scene is 1)
+    assert data["reference"] == "LaneGCN"
+    rows = {r.label: r for r in result.rows}
+    for label in ("Agent-Base", "DGFNet"):
+        top = rows[label].vs_reference["min_fde_k6_top1pct"]
+        assert top.scenarios == 1
+        assert top.estimate == pytest.approx(rows[label].mean("min_fde_k6_top1pct")
+                                             - rows["LaneGCN"].mean("min_fde_k6_top1pct"))
+        assert rows[label].vs_reference["min_fde_k6"].scenarios == 4
+    assert "Δ vs LaneGCN (95 % CI)" in text
 
 
 def test_reproduce_resumes_after_kill(workdir, tmp_path):

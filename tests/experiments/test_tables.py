@@ -29,9 +29,10 @@ def _result(comparable: bool = False) -> TableResult:
 
 def test_mean_std_and_difference():
     row = _result().rows[0]
-    assert row.mean("min_fde_k6") == 1.5 and row.std("min_fde_k6") == 0.5
+    assert row.mean("min_fde_k6") == 1.5
+    assert row.std("min_fde_k6") == pytest.approx(0.5 ** 0.5)  # sample std (ddof 1)
     cells = markdown_rows(_result())
-    assert cells[0] == ["DGFNet", "1.500 ± 0.500", "0.892", "+0.608", "9.00 → 1.50", "done"]
+    assert cells[0] == ["DGFNet", "1.500 ± 0.707", "0.892", "+0.608", "9.00 → 1.50", "done"]
     assert cells[1] == ["CV", "3.250", "-", "-", "-", "done"]
     assert cells[2] == ["Pending", "-", "-", "-", "-", "pending (0/1 runs)"]
 

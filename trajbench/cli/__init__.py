@@ -17,7 +17,7 @@ from trajbench.adapter import DatasetConfigError
 #: the command modules, in the order their commands are listed by ``--help``
 COMMAND_MODULES: tuple[str, ...] = tuple(
     f"trajbench.cli.{name}" for name in ("data", "train", "evaluate", "experiments", "submit",
-                                         "plot", "closed_loop", "template"))
+                                         "plot", "closed_loop", "template", "stats"))
 
 EPILOG = """\
 typical session:

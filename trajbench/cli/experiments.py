@@ -23,7 +23,7 @@ def _setup(args: argparse.Namespace):
         options=parse_assignments(args.option, "--option"), scale=scale, seeds=args.seeds,
         workdir=Path(args.workdir), results=Path(args.results) if args.results else None,
         progress=not args.no_progress, precision=args.precision, device=args.device,
-        workers=args.workers,
+        workers=args.workers, resamples=args.resamples, bootstrap_seed=args.bootstrap_seed,
     )
 
 
@@ -69,17 +69,20 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from trajbench.experiments.compare import compare, compare_spec
+    from trajbench.experiments.compare import compare, compare_spec, verdict_summary
     from trajbench.experiments.reproduce import pending_requests
 
     setup = _setup(args)
+    spec = compare_spec(args.predictors, with_defaults=not args.no_defaults,
+                        reference=args.reference)  # refuses an unknown --reference first
     if args.plan or args.launcher == "plan":
-        spec = compare_spec(args.predictors, with_defaults=not args.no_defaults)
         return _print_plan(pending_requests(spec, setup), setup.assumption)
     launcher = None if args.aggregate else _launcher(args)
-    _, md, _ = compare(args.predictors, setup, with_defaults=not args.no_defaults,
-                       launcher=launcher, aggregate_only=args.aggregate)
+    result, md, _ = compare(args.predictors, setup, with_defaults=not args.no_defaults,
+                            launcher=launcher, aggregate_only=args.aggregate,
+                            reference=args.reference)
     print(md.read_text())
+    print(verdict_summary(result))
     return 0
 
 
@@ -119,6 +122,10 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-wait", action="store_true",
                    help="submitit: return once submitted; build the table later with "
                         "--aggregate")
+    p.add_argument("--resamples", type=int, default=10_000,
+                   help="bootstrap resamples of the intervals (default 10,000)")
+    p.add_argument("--bootstrap-seed", type=int, default=0,
+                   help="seed of the bootstrap resamples (default 0; written to the results)")
     p.add_argument("--no-progress", action="store_true")
 
 
@@ -142,5 +149,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--predictors", nargs="+", required=True, help="registry names")
     p.add_argument("--no-defaults", action="store_true",
                    help="do not add constant_velocity, lanegcn and dgfnet")
+    p.add_argument("--reference", metavar="ROW",
+                   help="the predictor every other row is compared with (Δ, 95 %% interval, "
+                        "verdict); default dgfnet when compared, else the first predictor")
     _add_run_options(p)
     p.set_defaults(func=cmd_compare)

@@ -323,6 +323,9 @@ def _score_single(store, gt, protocol, ks, groups, agents, allow_missing, miss_t
     per_scenario: dict[str, list] = {"scenario_ids": gt.scenario_ids[rows[focal]].tolist()}
     per_scenario.update({name: _floats(v.numpy()[focal]) for name, v in metrics.items()})
     per_scenario["cv_fde"] = _floats(cv[focal])
+    if protocol != "av1" and agents != "focal":  # means over every scored track
+        per_scenario.update(_track_sums(gt.scenario_ids[rows], gt.scenario_ids[rows[focal]],
+                                        metrics))
     missing = _missing_report(store, gt, all_rows, all_idx, dropped)
     conventions = {"tracks": agents, "renormalize": protocol == "av1",
                    "probabilities": _prob_convention(protocol, renormalize),
@@ -332,6 +335,30 @@ def _score_single(store, gt, protocol, ks, groups, agents, allow_missing, miss_t
                                  "(and a miss)"}
     return _result(protocol, ks, acc, len(np.unique(gt.scenario_ids[rows])), len(rows),
                    conventions, missing, per_scenario, _non_finite(store, idx, metrics))
+
+
+def _track_sums(row_scenarios: np.ndarray, focal_scenarios: np.ndarray,
+                metrics: Mapping[str, torch.Tensor]) -> dict[str, list]:
+    """Per scenario, in the order of `focal_scenarios`: ``num_tracks`` (its scored tracks) and,
+    per metric, ``track_sum_<metric>`` (the sum of the values the mean keeps: +inf where one is
+    +inf) and, where the mean leaves some values out (NaN, -inf), ``track_n_<metric>`` (the
+    values kept). Over scenarios, sum / count is the overall mean over tracks: what
+    `trajbench.evaluation.statistics` resamples scene by scene."""
+    uniq, inverse = np.unique(row_scenarios, return_inverse=True)
+    pos = np.searchsorted(uniq, focal_scenarios)
+    size = len(uniq)
+    out: dict[str, list] = {"num_tracks": np.bincount(inverse, minlength=size)[pos].tolist()}
+    for name, tensor in metrics.items():
+        values = tensor.numpy().astype(np.float64)
+        finite, posinf = np.isfinite(values), np.isposinf(values)
+        sums = np.bincount(inverse, weights=np.where(finite, values, 0.0), minlength=size)
+        infinite = np.bincount(inverse, weights=posinf.astype(np.float64), minlength=size) > 0
+        out[f"track_sum_{name}"] = _floats(np.where(infinite, np.inf, sums)[pos])
+        if not np.all(finite | posinf):
+            kept = np.bincount(inverse, weights=(finite | posinf).astype(np.float64),
+                               minlength=size)
+            out[f"track_n_{name}"] = kept[pos].astype(np.int64).tolist()
+    return out
 
 
 def _prob_convention(protocol: str, renormalize: bool) -> str:
@@ -489,7 +516,7 @@ def merge_scores(parts: Sequence[Mapping[str, Any]],
     for name, (hits, total) in counts.items():
         overall[name] = hits / total
     keys = list(dict.fromkeys(k for part in parts for k in part["per_scenario"]))
-    per_scenario = {k: [v for part in parts for v in part["per_scenario"].get(k, [])]
+    per_scenario = {k: [v for part in parts for v in _per_scenario_column(part, k)]
                     for k in keys}
     non_finite_tracks: dict[str, int] = {}
     for part in parts:
@@ -522,6 +549,17 @@ def merge_scores(parts: Sequence[Mapping[str, Any]],
     if counts:
         merged["pooled_counts"] = counts
     return merged
+
+
+def _per_scenario_column(part: Mapping[str, Any], key: str) -> list:
+    """One chunk's per-scenario list `key`; a chunk without ``track_n_<metric>`` kept every
+    value of its tracks, so its counts are its ``num_tracks``."""
+    per = part["per_scenario"]
+    if key in per:
+        return list(per[key])
+    if key.startswith("track_n_"):
+        return list(per.get("num_tracks", []))
+    return []
 
 
 # --- split-level scoring -----------------------------------------------------------------------

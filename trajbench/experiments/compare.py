@@ -37,8 +37,11 @@ METRICS = ("brier_min_fde_k6", "min_ade_k6", "min_fde_k6", "miss_k6", "min_fde_k
 PERCENTS = (1, 2, 3, 4, 5)
 
 
-def compare_spec(predictors: Sequence[str], with_defaults: bool = True) -> TableSpec:
-    """The comparison table: the given registry names, then the defaults not already listed."""
+def compare_spec(predictors: Sequence[str], with_defaults: bool = True,
+                 reference: str | None = None) -> TableSpec:
+    """The comparison table: the given registry names, then the defaults not already listed;
+    `reference` (a row, i.e. a registry name; default ``dgfnet`` when it is a row, else the
+    first predictor) is the row every other row is compared with."""
     from trajbench.registry import PREDICTORS
 
     names = list(dict.fromkeys(predictors))
@@ -48,9 +51,15 @@ def compare_spec(predictors: Sequence[str], with_defaults: bool = True) -> Table
         raise ValueError("compare needs at least one predictor")
     for name in names:
         PREDICTORS.get(name)  # unknown names fail here, with the registry's message
+    if reference is None:
+        reference = "dgfnet" if "dgfnet" in names else names[0]
+    elif reference not in names:
+        raise ValueError(f"--reference {reference!r} is not one of the compared predictors "
+                         f"({', '.join(names)})")
     return TableSpec(
         name="compare", title="Predictor comparison", kind="efficiency", split="val",
         metrics=METRICS, rows=tuple(Row(label=n, predictor=n) for n in names),
+        reference=reference,
     )
 
 
@@ -155,10 +164,34 @@ def scene_plots(ctx: AggregateContext, result: TableResult, setup: ReproduceSetu
                            "error)\n\n" + "\n\n".join(links))
 
 
+#: the metrics whose verdicts the printed summary lists
+SUMMARY_METRICS = ("brier_min_fde_k6", "min_fde_k6", "min_ade_k6", "miss_k6")
+
+
+def verdict_summary(result: TableResult) -> str:
+    """The verdicts of every row against the reference, for the terminal: one line per row,
+    ``metric Δ [low, high] verdict`` for `SUMMARY_METRICS`."""
+    from trajbench.experiments.tables import metric_label
+
+    if result.reference is None:
+        return "No verdicts: the reference row has no finished evaluation."
+    lines = [f"Against {result.reference} (row - {result.reference}; 95 % intervals, lower is "
+             f"better):"]
+    for row in result.rows:
+        if row.label == result.reference:
+            continue
+        cells = [f"{metric_label(m)} {row.vs_reference[m].describe()}"
+                 for m in SUMMARY_METRICS if m in row.vs_reference]
+        lines.append(f"  {row.label}: " + ("; ".join(cells) if cells else "no finished runs"))
+    return "\n".join(lines)
+
+
 def compare(predictors: Sequence[str], setup: ReproduceSetup, with_defaults: bool = True,
-            launcher: Launcher | None = None, aggregate_only: bool = False):
-    """Train and evaluate every pending row, write the comparison; returns (result, md, json)."""
-    spec = compare_spec(predictors, with_defaults)
+            launcher: Launcher | None = None, aggregate_only: bool = False,
+            reference: str | None = None):
+    """Train and evaluate every pending row, write the comparison; returns (result, md, json).
+    Every row is compared with `reference` (`compare_spec`)."""
+    spec = compare_spec(predictors, with_defaults, reference)
 
     def finish(ctx: AggregateContext, result: TableResult) -> None:
         breakdowns(ctx, result)

@@ -20,13 +20,14 @@ from __future__ import annotations
 
 import itertools
 import json
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from trajbench.evaluation.statistics import Interval
 from trajbench.evaluation.store import PredictionStore
 from trajbench.experiments.jobs import DataSource, Job
 from trajbench.experiments.specs import EnsembleKnobs
@@ -177,7 +178,9 @@ class KnobCell:
         return float(np.mean(self.values[metric]))
 
     def std(self, metric: str) -> float:
-        return float(np.std(self.values[metric]))
+        """Sample std (ddof 1) over the subsets; 0 for one subset."""
+        values = self.values[metric]
+        return float(np.std(values, ddof=1)) if len(values) > 1 else 0.0
 
 
 def knob_study(scorer: EnsembleScorer, jobs: Sequence[Job], knobs: EnsembleKnobs,
@@ -230,12 +233,13 @@ def knob_markdown(cells: Sequence[KnobCell], metrics: Sequence[str], floor: dict
     return "\n".join([
         "## The ensemble's knobs (same stores, no retraining)", "",
         "Every subset of the member seeds of each size is ensembled (K-means into 6 modes) and "
-        "scored; a cell is the mean ± population std over those subsets. One member is the "
-        "model alone (its 6 modes re-sorted by probability), so the first line is the members' "
-        "mean. `k-means++` starts from greedy weighted k-means++ with a fixed seed; `reference "
-        "init` starts from the 6 modes of the subset's member with the lowest brier-minFDE6 on "
-        "this split (the reference spec's choice, section 8; picking on the evaluated split "
-        "flatters it slightly). "
+        "scored; a cell is the mean ± sample std over those subsets (they share members, so "
+        "the std shows how much the choice of members moves the ensemble, not an interval). "
+        "One member is the model alone (its 6 modes re-sorted by probability), so the first "
+        "line is the members' mean. `k-means++` starts from greedy weighted k-means++ with a "
+        "fixed seed; `reference init` starts from the 6 modes of the subset's member with the "
+        "lowest brier-minFDE6 on this split (the reference spec's choice, section 8; picking "
+        "on the evaluated split flatters it slightly). "
         + (f"Constant-velocity floor: {floor_text}." if floor_text else ""), "",
         tabulate(lines, headers=headers, tablefmt="github", disable_numparse=True),
     ])
@@ -259,7 +263,8 @@ class SeedNoise:
 
     @property
     def std(self) -> float:
-        return float(np.std(self.members))
+        """Sample std (ddof 1) over the members; 0 for one member."""
+        return float(np.std(self.members, ddof=1)) if len(self.members) > 1 else 0.0
 
     @property
     def gain(self) -> float:
@@ -285,32 +290,57 @@ def _stds(value: float | None) -> str:
 
 def seed_noise_markdown(noise: Sequence[SeedNoise], seeds: Sequence[int],
                         pooled_min_fde: float | None = None,
-                        headline: Sequence[str] = ("brier_min_fde_k6", "min_fde_k6")) -> str:
+                        headline: Sequence[str] = ("brier_min_fde_k6", "min_fde_k6"),
+                        gains: Mapping[str, Interval] | None = None) -> str:
     """The verdict on the `headline` metrics and the per-seed numbers of every metric as a
-    Markdown section; `pooled_min_fde`: `EnsembleScorer.pooled_oracle` of the members."""
+    Markdown section; `pooled_min_fde`: `EnsembleScorer.pooled_oracle` of the members;
+    `gains`: per metric, the paired bootstrap interval of ``ensemble - members' mean``
+    (`trajbench.evaluation.statistics.compare_rows`, on the scenes, conditional on the
+    members), which decides the verdict."""
     from tabulate import tabulate
 
     from trajbench.experiments.tables import metric_label
 
-    rows = [[metric_label(n.metric)] + [f"{v:.3f}" for v in n.members]
-            + [f"{n.mean:.3f} ± {n.std:.3f}", f"{n.ensemble:.3f}", f"{n.gain:+.3f}",
-               _stds(n.gain_in_stds)] for n in noise]
+    gains = gains or {}
+    rows = []
+    for n in noise:
+        gain = gains.get(n.metric)
+        rows.append([metric_label(n.metric)] + [f"{v:.3f}" for v in n.members]
+                    + [f"{n.mean:.3f} ± {n.std:.3f}", f"{n.ensemble:.3f}", f"{n.gain:+.3f}",
+                       "-" if gain is None else f"[{gain.low:+.3f}, {gain.high:+.3f}]",
+                       "-" if gain is None else gain.verdict, _stds(n.gain_in_stds)])
     headers = (["metric"] + [f"seed {s}" for s in seeds]
-               + ["members mean ± std", "ensemble", "ensemble − mean", "in member stds"])
+               + ["members mean ± std", "ensemble", "ensemble − mean",
+                  "95 % CI (paired, scenes)", "verdict", "in member stds"])
     verdicts = []
     for n in (n for n in noise if n.metric in headline):
-        word = "beats" if n.gain < 0 else "does not beat"
-        best = " and its best member" if n.ensemble < min(n.members) else ""
-        verdicts.append(f"{metric_label(n.metric)}: the ensemble {word} the members' mean"
-                        f"{best} ({n.ensemble:.3f} against {n.mean:.3f} ± {n.std:.3f}, "
+        gain = gains.get(n.metric)
+        if gain is None:
+            word = "beats" if n.gain < 0 else "does not beat"
+            verdicts.append(f"{metric_label(n.metric)}: the ensemble {word} the members' mean "
+                            f"({n.ensemble:.3f} against {n.mean:.3f} ± {n.std:.3f}, "
+                            f"{_stds(n.gain_in_stds)} member stds; no interval)")
+            continue
+        word = {"better": "beats", "worse": "is worse than",
+                "not resolved": "cannot be told from",
+                "not computable": "cannot be compared with"}[gain.verdict]
+        verdicts.append(f"{metric_label(n.metric)}: the ensemble {word} the members' mean "
+                        f"({n.ensemble:.3f} against {n.mean:.3f}: {gain.describe()}, "
                         f"{_stds(n.gain_in_stds)} member stds)")
     pooled = "" if pooled_min_fde is None else (
         f" The best of all {len(seeds)} x 6 pooled candidates has minFDE {pooled_min_fde:.3f} "
         f"(an oracle over {6 * len(seeds)} modes, not a 6-mode forecast): what the members "
         f"hold before K-means merges them into 6.")
+    scenes = next(iter(gains.values())).scenarios if gains else None
+    how = "" if scenes is None else (
+        f" The interval is a paired bootstrap over the {scenes} scenes "
+        f"({next(iter(gains.values())).resamples:,} resamples), conditional on these "
+        f"{len(seeds)} members: it says whether the ensemble beats the mean of these members "
+        f"on scenes like these, not what another set of seeds would give (one ensemble does "
+        f"not measure its own seed noise; the knob study's spread over subsets shows it).")
     return "\n".join(["## Ensemble gain against seed noise", "",
-                      "**" + "; ".join(verdicts) + ".**" + pooled + " Every metric, per seed "
-                      "(lower is better for all):", "",
+                      "**" + "; ".join(verdicts) + ".**" + pooled + how + " Every metric, per "
+                      "seed (lower is better for all; std: sample std over the members):", "",
                       tabulate(rows, headers=headers, tablefmt="github",
                                disable_numparse=True)])
 

@@ -61,10 +61,14 @@ class TableKind:
         return done
 
     def fill(self, ctx: AggregateContext, row: Row, result: RowResult, done: list[Job]) -> None:
-        for metrics in _all_metrics(done):
+        """Each job's value of every spec metric and its per-scenario values (what the
+        intervals resample), keyed by the job's seed."""
+        for job, metrics in _job_metrics(done):
+            scores = metrics.protocol_scores()
             for m in ctx.spec.metrics:
                 if m in metrics.metrics:
-                    result.values.setdefault(m, []).append(float(metrics.metrics[m]))
+                    result.add_sample(m, job.seed, float(metrics.metrics[m]),
+                                      _sample(scores, m, str(job.metrics_path)))
 
     def finish(self, ctx: AggregateContext, result: TableResult, stem: Path) -> list[Path]:
         """Add sections (and data in ``result.extra``) after the rows; figures go to
@@ -106,6 +110,7 @@ class EnsembleKind(TableKind):
         if row.member is not None:
             super().fill(ctx, row, result, done)
             result.label = f"{row.label} (seed {done[0].seed})"
+            result.conditional = True  # one of the reference's own seeds
             return
         if not row.ensemble:
             super().fill(ctx, row, result, done)
@@ -114,10 +119,14 @@ class EnsembleKind(TableKind):
             result.status = "pending (an ensemble needs 2+ finished seeds)"
             return
         knobs = ctx.spec.knobs
-        scored = _scorer(ctx).score(done, "kmeans++", knobs.seed if knobs else 0)
+        scorer = _scorer(ctx)
+        scored = scorer.score(done, "kmeans++", knobs.seed if knobs else 0)
+        source = str(scorer.folder(done, "kmeans++", knobs.seed if knobs else 0))
+        result.conditional = True  # built from the reference's seeds
         for m in ctx.spec.metrics:
             if m in scored["metrics"]:
-                result.values[m] = [float(scored["metrics"][m])]
+                result.add_sample(m, 0, float(scored["metrics"][m]),
+                                  _sample(scored, m, source))
 
     def curve_runs(self, ctx: AggregateContext) -> list[tuple[str, Path]]:
         """Every seed of the single-model row: the curves show the seed noise."""
@@ -146,7 +155,10 @@ class EnsembleKind(TableKind):
         members = {m: [float(x.metrics[m]) for x in per_job] for m in ctx.spec.metrics}
         noise = [study.SeedNoise(m, members[m], float(ensemble[m])) for m in ctx.spec.metrics]
         pooled = scorer.pooled_oracle(done)
-        result.sections.append(study.seed_noise_markdown(noise, [j.seed for j in done], pooled))
+        ensemble_row = next((r for r in result.rows if r.label == row.label), None)
+        gains = dict(ensemble_row.vs_reference) if ensemble_row is not None else {}
+        result.sections.append(study.seed_noise_markdown(noise, [j.seed for j in done], pooled,
+                                                         gains=gains))
         result.extra["seed_noise"] = [n.to_dict() for n in noise]
         result.extra["pooled_candidates_min_fde"] = pooled
         floor_row = next((r for r in result.rows if r.predictor == "constant_velocity"), None)
@@ -195,13 +207,18 @@ class HardSamplesKind(TableKind):
         if ranked is None:
             result.status = f"pending (needs the {ctx.spec.rank_by} runs to rank scenes)"
             return
+        from trajbench.evaluation.statistics import ScenarioValues
+
         ids, subsets = ranked
-        for metrics in _all_metrics(done):
+        for job, metrics in _job_metrics(done):
             values = metrics.aligned(ids)
-            result.values.setdefault("min_fde_k6", []).append(float(values.mean()))
+            whole = ScenarioValues.of_means(ids, values)
+            result.add_sample("min_fde_k6", job.seed, float(values.mean()), whole)
             for p, idx in subsets.items():
                 key = f"min_fde_k6_top{p:g}pct"
-                result.values.setdefault(key, []).append(float(values[idx.numpy()].mean()))
+                chosen = idx.numpy()
+                result.add_sample(key, job.seed, float(values[chosen].mean()),
+                                  whole.take(np.searchsorted(whole.scenario_ids, ids[chosen])))
 
     def finish(self, ctx: AggregateContext, result: TableResult, stem: Path) -> list[Path]:
         """The subsets ranked by every row's own per-scene minFDE6 (first seed), beside the
@@ -283,6 +300,22 @@ KINDS: dict[str, TableKind] = {k.name: k for k in (RowsKind(), EnsembleKind(),
 
 def _all_metrics(done: list[Job]) -> list[EvalMetrics]:
     return [m for m in (j.metrics() for j in done) if m is not None]
+
+
+def _job_metrics(done: list[Job]) -> list[tuple[Job, EvalMetrics]]:
+    """``(job, its metrics)`` of the finished jobs, each metrics.json read once."""
+    return [(j, m) for j, m in ((j, j.metrics()) for j in done) if m is not None]
+
+
+def _sample(scores: dict[str, Any], metric: str, source: str) -> Any:
+    """The run sample of `metric` (`trajbench.evaluation.statistics.scenario_values`), None
+    when the scores hold no per-scenario values of it; values that do not reproduce the
+    overall number raise (an interval of the wrong values would be plausible and wrong)."""
+    from trajbench.evaluation.statistics import has_scenario_values, scenario_values
+
+    if not has_scenario_values(scores, metric):
+        return None
+    return scenario_values(scores, metric, source)
 
 
 def latency_ms(model, source: DataSource, workdir: Path) -> float | None:

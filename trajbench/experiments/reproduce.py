@@ -33,6 +33,7 @@ from trajbench.experiments.specs import (
     load_table,
 )
 from trajbench.experiments.tables import RowResult, TableResult, hardware, write_table
+from trajbench.experiments.verdicts import add_statistics
 from trajbench.revision import git_revision
 
 SYNTHETIC_SEED = 0
@@ -58,6 +59,9 @@ class ReproduceSetup:
     device: str = "auto"
     #: DataLoader workers of every run and evaluation (None: the device's default)
     workers: int | None = None
+    #: bootstrap resamples and seed of the table's intervals (`trajbench.experiments.verdicts`)
+    resamples: int = 10_000
+    bootstrap_seed: int = 0
 
     def __post_init__(self) -> None:
         from trajbench.engine.requests import check_device, check_workers
@@ -236,7 +240,9 @@ def efficiency_plot(result: TableResult, out: Path) -> Path | None:
 
 def aggregate(ctx: AggregateContext, setup: ReproduceSetup,
               outcomes: dict[Path, JobOutcome] | None = None) -> TableResult:
-    """The table from whatever jobs are finished (missing ones leave their row pending)."""
+    """The table from whatever jobs are finished (missing ones leave their row pending), with
+    every row's interval and its difference from the spec's reference row
+    (`trajbench.experiments.verdicts.add_statistics`)."""
     outcomes = outcomes or {}
     spec, kind = ctx.spec, KINDS[ctx.spec.kind]
     published = load_published()
@@ -269,8 +275,9 @@ def aggregate(ctx: AggregateContext, setup: ReproduceSetup,
             kind.fill(ctx, row, result, shown)
             result.learning = _learning(shown)
         rows.append(result)
-    return TableResult(spec.name, spec.title, list(spec.metrics), rows,
-                       _header(ctx, setup))
+    table = TableResult(spec.name, spec.title, list(spec.metrics), rows, _header(ctx, setup))
+    add_statistics(table, spec.reference, setup.resamples, setup.bootstrap_seed)
+    return table
 
 
 def _learning(done: list[Job], metric: str = "min_fde_k6") -> tuple[float, float] | None:

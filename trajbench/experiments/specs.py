@@ -172,6 +172,9 @@ class TableSpec:
     #: ensemble tables: the knob study (None: none)
     knobs: EnsembleKnobs | None = None
     path: Path | None = None
+    #: the label of the row every other row is compared with (Δ vs reference, 95 % interval,
+    #: verdict); hard-samples tables default to their ranking row
+    reference: str | None = None
 
     def row(self, label: str) -> Row:
         for row in self.rows:
@@ -226,6 +229,8 @@ def load_table(name_or_path: str | Path, folder: Path = LEADERBOARDS) -> TableSp
             caveat=raw.get("caveat"),
             knobs=_knobs(raw["knobs"], path) if "knobs" in raw else None,
             path=path,
+            reference=raw.get("reference", raw.get("rank_by")
+                              if raw.get("kind") == "hard_samples" else None),
         )
     except KeyError as exc:
         raise SpecError(f"{path}: missing required key {exc}") from exc
@@ -275,6 +280,9 @@ def _check_spec(spec: TableSpec, path: Path) -> None:
         if (row.member is not None or row.ensemble) and spec.kind != "ensemble":
             raise SpecError(f"{path}: row {row.label!r}: member / ensemble rows belong to "
                             f"kind = \"ensemble\" tables")
+    if spec.reference is not None and spec.reference not in labels:
+        raise SpecError(f"{path}: reference {spec.reference!r} must be one of the rows "
+                        f"{labels}")
     if spec.knobs is not None and spec.kind != "ensemble":
         raise SpecError(f"{path}: [knobs] belongs to kind = \"ensemble\" tables")
     problem = KINDS[spec.kind].check(spec)

@@ -1,10 +1,12 @@
 """Result tables: our numbers beside the published ones, as Markdown (tabulate) and JSON.
 
-A `TableResult` holds one `RowResult` per spec row: per metric the mean and standard deviation
-over seeds (population std, 0 for one seed), the number of seeds, the published value and the
-difference ``ours - paper``. The Markdown file starts with a header saying what was run (dataset,
-scale, seeds, epochs, hardware, git revision, date) and, unless the scale is the paper's
-protocol on the paper's dataset, plainly that the numbers are not comparable with the paper.
+A `TableResult` holds one `RowResult` per spec row: per metric the mean and sample standard
+deviation (ddof 1; none for one seed) over seeds, the number of seeds, the published value and
+the difference ``ours - paper``, and, once `trajbench.experiments.verdicts.add_statistics` has
+run, the row's difference from the table's reference row with its 95 % interval and verdict.
+The Markdown file starts with a header saying what was run (dataset, scale, seeds, epochs,
+hardware, git revision, date) and, unless the scale is the paper's protocol on the paper's
+dataset, plainly that the numbers are not comparable with the paper.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import torch
 from tabulate import tabulate
 
 from trajbench.evaluation.results import dumps_strict
+from trajbench.evaluation.statistics import Interval, ScenarioValues
 from trajbench.io import atomic_write_text
 from trajbench.precision import cpu_info
 
@@ -55,17 +58,36 @@ class RowResult:
     error: str | None = None
     #: trained rows: validation minFDE6 after the first and the last epoch (mean over seeds)
     learning: tuple[float, float] | None = None
+    #: per metric, each seed's per-scenario values (``{metric: {seed: ScenarioValues}}``), what
+    #: the intervals resample; not written (the run folders hold them)
+    samples: dict[str, dict[int, ScenarioValues]] = field(default_factory=dict, repr=False)
+    #: this row's seed noise is not measured apart from the reference's: it is compared on the
+    #: scenarios only, conditional on the seeds that ran (an ensemble of the reference's seeds,
+    #: one of its members)
+    conditional: bool = False
+    #: per metric, ``value - reference value`` with its interval (`verdicts.add_statistics`)
+    vs_reference: dict[str, Interval] = field(default_factory=dict)
+    #: per metric, the interval of this row's own value (`verdicts.add_statistics`)
+    intervals: dict[str, Interval] = field(default_factory=dict)
 
     def mean(self, metric: str) -> float | None:
         v = self.values.get(metric)
         return None if not v else float(sum(v) / len(v))
 
     def std(self, metric: str) -> float | None:
+        """The sample standard deviation (ddof 1) over seeds; None for fewer than 2 seeds."""
         v = self.values.get(metric)
-        if not v:
+        if not v or len(v) < 2:
             return None
         m = sum(v) / len(v)
-        return float(math.sqrt(sum((x - m) ** 2 for x in v) / len(v)))
+        return float(math.sqrt(sum((x - m) ** 2 for x in v) / (len(v) - 1)))
+
+    def add_sample(self, metric: str, seed: int, value: float,
+                   sample: ScenarioValues | None) -> None:
+        """One seed's value of `metric` and, where it has them, its per-scenario values."""
+        self.values.setdefault(metric, []).append(float(value))
+        if sample is not None:
+            self.samples.setdefault(metric, {})[seed] = sample
 
 
 @dataclass
@@ -80,14 +102,23 @@ class TableResult:
     #: extra Markdown sections (e.g. breakdowns) and their data, appended to both files
     sections: list[str] = field(default_factory=list)
     extra: dict[str, Any] = field(default_factory=dict)
+    #: the row every other row is compared with (its label; None: no comparisons)
+    reference: str | None = None
+    #: the lines under the table: seed spread, minimum detectable difference, unresolved gaps
+    statistics_lines: list[str] = field(default_factory=list)
 
     def to_json(self) -> dict[str, Any]:
         out = {"table": self.table, "title": self.title, "metrics": self.metrics,
-               "header": self.header, "rows": [], **self.extra}
+               "header": self.header, "reference": self.reference, "rows": [], **self.extra}
         for r in self.rows:
-            row = asdict(r)
+            row = {k: v for k, v in asdict(r).items()
+                   if k not in ("samples", "vs_reference", "intervals")}
             row["mean"] = {m: r.mean(m) for m in self.metrics}
             row["std"] = {m: r.std(m) for m in self.metrics}
+            row["std_ddof"] = 1
+            row["seeds"] = {m: sorted(r.samples[m]) for m in self.metrics if m in r.samples}
+            row["interval"] = {m: i.to_dict() for m, i in r.intervals.items()}
+            row["vs_reference"] = {m: i.to_dict() for m, i in r.vs_reference.items()}
             means = {m: r.mean(m) for m in self.metrics}
             row["difference"] = {
                 m: mean - r.published[m]
@@ -118,33 +149,57 @@ def markdown_rows(result: TableResult) -> list[list[str]]:
     numbers, the paper's value and the difference; then the learning curve and the status."""
     lines = []
     with_paper = _with_paper(result)
+    compared = _compared(result)
+    seeds = result.header.get("seeds")
     for r in result.rows:
         cells = [r.label]
         for m in result.metrics:
             mean, std = r.mean(m), r.std(m)
             ours = _fmt(mean, m)
-            if mean is not None and len(r.values.get(m, [])) > 1:
+            n = len(r.values.get(m, []))
+            if mean is not None and std is not None:
                 ours += f" ± {_fmt(std, m)}"
+            if mean is not None and seeds is not None and n != seeds and not r.conditional:
+                ours += f" (n={n})"
             paper = r.published.get(m)
             diff = None if mean is None or paper is None else mean - paper
             sign = "" if diff is None or diff < 0 else "+"
             cells.append(ours)
             if m in with_paper:
                 cells += [_fmt(paper, m), "-" if diff is None else sign + _fmt(diff, m)]
+            if m in compared:
+                cells.append(_vs_reference_cell(result, r, m))
         cells.append("-" if r.learning is None else f"{r.learning[0]:.2f} → {r.learning[1]:.2f}")
         cells.append(r.status)
         lines.append(cells)
     return lines
 
 
+def _compared(result: TableResult) -> set[str]:
+    """Metrics for which some row has a difference from the reference row (they get a
+    "Δ vs reference" column)."""
+    return {m for m in result.metrics if any(m in r.vs_reference for r in result.rows)}
+
+
+def _vs_reference_cell(result: TableResult, row: RowResult, metric: str) -> str:
+    if row.label == result.reference:
+        return "reference"
+    interval = row.vs_reference.get(metric)
+    return "-" if interval is None else interval.describe(3)
+
+
 def to_markdown(result: TableResult) -> str:
-    """The results file: title, header, warning, table (tabulate, GitHub flavour), sources."""
+    """The results file: title, header, warning, table (tabulate, GitHub flavour), the
+    statistics lines, sources."""
     h = result.header
     headers = ["row"]
     with_paper = _with_paper(result)
+    compared = _compared(result)
     for m in result.metrics:
         label = metric_label(m)
         headers += [f"{label} ours", f"{label} paper", "Δ"] if m in with_paper else [label]
+        if m in compared:
+            headers.append(f"{label} Δ vs {result.reference} (95 % CI)")
     headers += ["val minFDE6 first → last epoch", "status"]
     lines = [f"# {result.title}", ""]
     if not h.get("comparable_with_paper"):
@@ -162,11 +217,14 @@ def to_markdown(result: TableResult) -> str:
             lines += ["", floor]
     lines += ["", tabulate(markdown_rows(result), headers=headers, tablefmt="github",
                            disable_numparse=True), ""]
+    for line in result.statistics_lines:
+        lines += [line, ""]
     sources = sorted({(r.label, r.published_source) for r in result.rows if r.published_source})
     if sources:
         lines += ["Published numbers:", ""] + [f"- {label}: {src}" for label, src in sources]
         lines.append("")
-    lines.append("Ours: mean ± population std over seeds; Δ = ours − paper.")
+    lines.append("Ours: mean ± sample std (ddof 1) over the seeds (n = the header's seeds unless "
+                 "a cell says otherwise); Δ = ours − paper.")
     for section in result.sections:
         lines += ["", section]
     return "\n".join(lines) + "\n"

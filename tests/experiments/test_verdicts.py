@@ -1,0 +1,143 @@
+"""Table statistics: every row's interval, Δ vs the reference row with verdicts, the lines under
+the table, and what the JSON keeps (trajbench.experiments.verdicts)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from trajbench.evaluation.statistics import Bootstrap, ScenarioValues, compare_rows, row_interval
+from trajbench.experiments.tables import RowResult, TableResult, to_markdown, write_table
+from trajbench.experiments.verdicts import add_statistics, pooled_seed_std
+
+SCENES = np.array([f"s{i:03d}" for i in range(120)])
+
+
+def _row(label: str, predictor: str, offset: float, seeds: int, rng: np.random.Generator,
+         published: float | None = None) -> RowResult:
+    """A row whose per-scene minFDE6 is a shared scene difficulty plus `offset`, a per-seed
+    shift (std 0.05) and per-scene noise."""
+    row = RowResult(label, predictor, published={"min_fde_k6": published} if published else {})
+    difficulty = np.random.default_rng(7).gamma(2.0, 1.0, len(SCENES))
+    for seed in range(seeds):
+        values = difficulty + offset + rng.normal(0, 0.05) + rng.normal(0, 0.3, len(SCENES))
+        sample = ScenarioValues.of_means(SCENES, values)
+        row.add_sample("min_fde_k6", seed, sample.value, sample)
+    return row
+
+
+def _table(seeds: int = 3, comparable: bool = False) -> TableResult:
+    rng = np.random.default_rng(0)
+    rows = [
+        _row("Constant velocity (floor)", "constant_velocity", 2.0, 1, rng),
+        _row("Worse", "dgfnet_scene_base", 0.5, seeds, rng),
+        _row("Close", "dgfnet_sff", 0.005, seeds, rng),
+        _row("DGFNet", "dgfnet", 0.0, seeds, rng, published=2.0),
+        RowResult("Pending", "dgfnet_ffi_sff", status="pending (0/3 runs)"),
+    ]
+    header = {"dataset": "synthetic", "scale": "small", "seeds": seeds,
+              "comparable_with_paper": comparable}
+    return TableResult("ablation", "Ablation", ["min_fde_k6"], rows, header)
+
+
+def test_every_row_gets_the_interval_and_verdict_the_statistics_module_gives():
+    table = _table()
+    add_statistics(table, "DGFNet", resamples=2000, seed=3)
+    rows = {r.label: r for r in table.rows}
+    boot = Bootstrap(len(SCENES), 2000, 3)
+    ref = rows["DGFNet"].samples["min_fde_k6"]
+    for label in ("Constant velocity (floor)", "Worse", "Close"):
+        expected = compare_rows(rows[label].samples["min_fde_k6"], ref, boot)
+        assert rows[label].vs_reference["min_fde_k6"] == expected
+        assert rows[label].intervals["min_fde_k6"] == row_interval(
+            rows[label].samples["min_fde_k6"], boot)
+    assert rows["Worse"].vs_reference["min_fde_k6"].verdict == "worse"
+    assert rows["Constant velocity (floor)"].vs_reference["min_fde_k6"].verdict == "worse"
+    assert rows["Close"].vs_reference["min_fde_k6"].verdict == "not resolved"
+    assert rows["Close"].vs_reference["min_fde_k6"].sources == "seeds and scenarios"
+    assert rows["Close"].vs_reference["min_fde_k6"].paired  # same seeds 0, 1, 2
+    assert not rows["Constant velocity (floor)"].vs_reference["min_fde_k6"].paired
+    assert "min_fde_k6" not in rows["DGFNet"].vs_reference
+    assert rows["Pending"].vs_reference == {} and rows["Pending"].intervals == {}
+
+
+def test_markdown_has_the_reference_column_and_the_lines_under_the_table():
+    table = _table()
+    add_statistics(table, "DGFNet", resamples=2000, seed=3)
+    text = to_markdown(table)
+    assert "minFDE6 Δ vs DGFNet (95 % CI)" in text
+    worse = table.rows[1].vs_reference["min_fde_k6"]
+    assert worse.describe() in text and worse.describe().endswith(" worse")
+    assert "| reference " in text
+    std = pooled_seed_std(table.rows[1:4], "min_fde_k6")
+    assert std is not None and std[1] == 3
+    assert f"minFDE6 {std[0]:.3f}" in text  # the pooled seed spread
+    assert "**Minimum detectable difference** against DGFNet" in text
+    assert "**minFDE6 against DGFNet: 2 of 3 rows resolved**" in text
+    assert "2,000 resamples, seed 3" in text
+    assert "mean ± sample std (ddof 1)" in text
+
+
+def test_one_seed_per_row_says_the_intervals_cover_scenario_noise_only():
+    table = _table(seeds=1)
+    add_statistics(table, "DGFNet", resamples=500)
+    text = to_markdown(table)
+    assert "**Seed spread: not measured** (one seed per row)" in text
+    close = table.rows[2].vs_reference["min_fde_k6"]
+    assert close.sources == "scenarios" and close.seeds_to_resolve is None
+
+
+def test_unresolved_gaps_get_the_seeds_that_would_resolve_them():
+    table = _table()
+    add_statistics(table, "DGFNet", resamples=2000)
+    close = table.rows[2].vs_reference["min_fde_k6"]
+    if close.seeds_to_resolve is not None:
+        assert close.seeds_to_resolve > 3
+        assert f"Close on minFDE6 ({close.estimate:+.3f}): about {close.seeds_to_resolve}" \
+            in to_markdown(table)
+    else:  # the scene noise alone is wider than a 0.005 m gap: more scenes, not seeds
+        assert "more scenes, not seeds" in (close.resolve_note or "")
+
+
+def test_conditional_rows_are_compared_on_the_scenes_only():
+    table = _table()
+    ensemble = table.rows[1]
+    ensemble.conditional = True
+    add_statistics(table, "DGFNet", resamples=1000)
+    assert ensemble.vs_reference["min_fde_k6"].sources == "scenarios"
+    assert ensemble.intervals["min_fde_k6"].sources == "scenarios"
+
+
+def test_json_keeps_intervals_resamples_and_seed(tmp_path):
+    table = _table()
+    add_statistics(table, "DGFNet", resamples=1000, seed=5)
+    _, js = write_table(table, tmp_path, "t")
+    data = json.loads(js.read_text())
+    assert data["reference"] == "DGFNet"
+    assert data["statistics"]["resamples"] == 1000 and data["statistics"]["rng_seed"] == 5
+    row = data["rows"][1]
+    assert row["std_ddof"] == 1 and row["seeds"]["min_fde_k6"] == [0, 1, 2]
+    assert row["vs_reference"]["min_fde_k6"]["verdict"] == "worse"
+    assert row["vs_reference"]["min_fde_k6"]["resamples"] == 1000
+    assert row["interval"]["min_fde_k6"]["low"] < row["mean"]["min_fde_k6"]
+    assert "samples" not in row
+
+
+def test_paper_scale_rows_say_whether_the_published_number_is_inside_their_interval():
+    table = _table(comparable=True)
+    add_statistics(table, "DGFNet", resamples=1000)
+    interval = table.rows[3].intervals["min_fde_k6"]
+    inside = interval.low <= 2.0 <= interval.high
+    word = "consistent with the paper" if inside else "differs from the paper"
+    assert f"DGFNet minFDE6 {word}" in to_markdown(table)
+
+
+def test_no_reference_row_gives_own_intervals_only():
+    table = _table()
+    add_statistics(table, "Pending", resamples=500)  # a row without finished runs
+    assert table.reference is None
+    assert all(r.vs_reference == {} for r in table.rows)
+    assert table.rows[3].intervals["min_fde_k6"].estimate == pytest.approx(
+        table.rows[3].mean("min_fde_k6"))

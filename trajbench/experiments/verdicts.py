@@ -1,0 +1,209 @@
+"""Intervals and verdicts of a results table: `trajbench.evaluation.statistics` applied to rows.
+
+`add_statistics` gives every row with per-scenario values, per metric, the interval of its own
+value and, unless it is the table's reference row (declared in the table spec), its difference
+from the reference with a 95 % interval and a verdict (better / worse / not resolved); then it
+writes the lines under the table: how the intervals are made, the seed spread, the minimum
+detectable difference, and for unresolved gaps the seeds that would resolve them. One
+`Bootstrap` per scene count (the same seed) serves every row and metric, so each resample is
+one draw of the val set for the whole table. Rows marked ``conditional`` (an ensemble of the
+reference's seeds, one of its members) are compared on the scenarios only.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from trajbench.evaluation.statistics import (
+    LEVEL,
+    POWER,
+    RESAMPLES,
+    Bootstrap,
+    Interval,
+    compare_rows,
+    row_interval,
+)
+from trajbench.experiments.tables import RowResult, TableResult, metric_label
+
+#: the metrics whose verdicts get a line under the table (where the table has them)
+HEADLINE = ("brier_min_fde_k6", "min_fde_k6")
+
+
+def add_statistics(result: TableResult, reference: str | None, resamples: int = RESAMPLES,
+                   seed: int = 0, level: float = LEVEL) -> None:
+    """Fill ``intervals`` and ``vs_reference`` of every row of `result`, its
+    ``statistics_lines`` and ``extra["statistics"]`` (module docstring). `reference`: the
+    label of the reference row (None, or a row without values: own intervals only)."""
+    boots: dict[int, Bootstrap] = {}
+
+    def bootstrap(num_scenarios: int) -> Bootstrap:
+        if num_scenarios not in boots:
+            boots[num_scenarios] = Bootstrap(num_scenarios, resamples, seed, level)
+        return boots[num_scenarios]
+
+    ref = next((r for r in result.rows if r.label == reference), None)
+    result.reference = reference if ref is not None and ref.samples else None
+    groups: dict[int, list[list[Any]]] = {}
+    for row in result.rows:
+        for seeds in row.samples.values():
+            group = [seeds[s] for s in sorted(seeds)]
+            groups.setdefault(group[0].num_scenarios, []).append(group)
+    for size, listed in groups.items():
+        bootstrap(size).precompute(listed)  # one pass over the weights per scene count
+    for row in result.rows:
+        for metric, seeds in row.samples.items():
+            size = next(iter(seeds.values())).num_scenarios
+            row.intervals[metric] = row_interval(seeds, bootstrap(size),
+                                                 seed_level=not row.conditional)
+            if ref is None or row is ref or metric not in ref.samples:
+                continue
+            row.vs_reference[metric] = compare_rows(seeds, ref.samples[metric],
+                                                    bootstrap(size),
+                                                    seed_level=not row.conditional)
+    result.statistics_lines = statistics_lines(result, resamples, seed, level)
+    result.extra["statistics"] = summary(result, resamples, seed, level)
+
+
+def pooled_seed_std(rows: list[RowResult], metric: str) -> tuple[float, int] | None:
+    """``(pooled sample std over seeds, rows pooled)`` of the rows with 2+ seeds of `metric`
+    (``sqrt(sum (n - 1) s^2 / sum (n - 1))``); None without such rows."""
+    num, den, used = 0.0, 0, 0
+    for row in rows:
+        values = row.values.get(metric, [])
+        if len(values) >= 2 and not row.conditional:
+            num += float(np.var(values, ddof=1)) * (len(values) - 1)
+            den += len(values) - 1
+            used += 1
+    return (math.sqrt(num / den), used) if den else None
+
+
+def _range(values: list[float], digits: int = 3) -> str:
+    lo, mid, hi = min(values), float(np.median(values)), max(values)
+    if len(values) == 1 or math.isclose(lo, hi):
+        return f"{mid:.{digits}f}"
+    return f"{mid:.{digits}f} (median; {lo:.{digits}f}-{hi:.{digits}f})"
+
+
+def _metrics(result: TableResult) -> list[str]:
+    return [m for m in result.metrics if any(m in r.samples for r in result.rows)]
+
+
+def statistics_lines(result: TableResult, resamples: int, seed: int, level: float) -> list[str]:
+    """The Markdown lines under the table (module docstring)."""
+    metrics = _metrics(result)
+    if not metrics:
+        return []
+    pct = f"{100 * level:g} %"
+    sizes = sorted({i.scenarios for r in result.rows for i in r.intervals.values()})
+    scenes = " / ".join(str(s) for s in sizes)
+    lines = [
+        f"**Intervals.** {pct} intervals from a bootstrap over the {scenes} scored scenes "
+        f"({resamples:,} resamples, seed {seed}; the same resamples for every row, so a "
+        f"difference is paired scene by scene; percentile interval, expanded for small samples)"
+        f" plus, for rows with 2+ seeds, a t-distributed seed level (rows with the same seeds "
+        f"are paired seed by seed). A difference is **better** / **worse** when its whole "
+        f"interval is below / above 0 (lower is better for every metric here), otherwise "
+        f"**not resolved**: the data cannot tell the rows apart."]
+    learned = [r for r in result.rows if r.predictor != "constant_velocity"]
+    spread = []
+    for m in metrics:
+        pooled = pooled_seed_std(learned, m)
+        if pooled is not None:
+            spread.append(f"{metric_label(m)} {pooled[0]:.3f}")
+    if spread:
+        used = max(p[1] for m in metrics if (p := pooled_seed_std(learned, m)) is not None)
+        lines.append(f"**Seed spread** (sample std over seeds, pooled over the {used} learned "
+                     f"rows with 2+ seeds): " + ", ".join(spread) + ".")
+    else:
+        lines.append("**Seed spread: not measured** (one seed per row): the intervals cover "
+                     "scenario noise only, and another training seed can move a row by more "
+                     "than they show.")
+    if result.reference is None:
+        return lines
+    mdd = []
+    for m in metrics:
+        values = [i.mdd for r in result.rows if (i := r.vs_reference.get(m)) is not None
+                  and i.mdd is not None and math.isfinite(i.mdd) and not r.conditional]
+        if values:
+            mdd.append(f"{metric_label(m)} {_range(values)}")
+    seeds = result.header.get("seeds")
+    if mdd:
+        lines.append(
+            f"**Minimum detectable difference** against {result.reference} (the true gap "
+            f"resolved in {100 * POWER:g} % of repeated experiments at {seeds} seed(s) per row "
+            f"and these scenes, if the spread stays as measured): " + "; ".join(mdd) + ".")
+    headline = [m for m in HEADLINE if m in metrics] or metrics[:2]
+    for m in headline:
+        lines.append(_verdict_line(result, m))
+    unresolved = [_resolve_text(r, m) for m in metrics for r in result.rows
+                  if (i := r.vs_reference.get(m)) is not None and i.verdict == "not resolved"
+                  and i.seeds_to_resolve is not None]
+    if unresolved:
+        lines.append("**Seeds that would resolve the open gaps** (an estimate: the seeds per "
+                     "row at which the interval would be narrower than the measured gap, if "
+                     "spread and gap stay as measured): " + "; ".join(unresolved) + ".")
+    if result.header.get("comparable_with_paper"):
+        lines.append(_paper_line(result))
+    return lines
+
+
+def _verdict_line(result: TableResult, metric: str) -> str:
+    by: dict[str, list[str]] = {}
+    for row in result.rows:
+        interval = row.vs_reference.get(metric)
+        if interval is not None:
+            by.setdefault(interval.verdict, []).append(row.label)
+    parts = [f"{verdict}: {', '.join(labels)}" for verdict, labels in by.items()]
+    total = sum(len(v) for v in by.values())
+    resolved = len(by.get("better", [])) + len(by.get("worse", []))
+    return (f"**{metric_label(metric)} against {result.reference}: {resolved} of {total} rows "
+            f"resolved** ({'; '.join(parts)}).")
+
+
+def _resolve_text(row: RowResult, metric: str) -> str:
+    interval = row.vs_reference[metric]
+    return (f"{row.label} on {metric_label(metric)} ({interval.estimate:+.3f}): about "
+            f"{interval.seeds_to_resolve} seeds per row")
+
+
+def _paper_line(result: TableResult) -> str:
+    """Per row and metric with a published number: inside the row's interval or not."""
+    parts = []
+    for row in result.rows:
+        for m, published in row.published.items():
+            interval = row.intervals.get(m)
+            if interval is None or not interval.finite:
+                continue
+            word = ("consistent with the paper" if interval.low <= published <= interval.high
+                    else "differs from the paper")
+            parts.append(f"{row.label} {metric_label(m)} {word} ({published:.3f} against "
+                         f"[{interval.low:.3f}, {interval.high:.3f}])")
+    return "**Against the published numbers** (the paper's value inside the row's interval " \
+           "over seeds and scenes): " + ("; ".join(parts) if parts else "no row to check") + "."
+
+
+def summary(result: TableResult, resamples: int, seed: int, level: float) -> dict[str, Any]:
+    """What the JSON keeps of the statistics besides the per-row intervals."""
+    learned = [r for r in result.rows if r.predictor != "constant_velocity"]
+    metrics = _metrics(result)
+    spread = {m: p[0] for m in metrics if (p := pooled_seed_std(learned, m)) is not None}
+    mdd: dict[str, list[float]] = {}
+    for m in metrics:
+        for row in result.rows:
+            interval: Interval | None = row.vs_reference.get(m)
+            if interval is not None and interval.mdd is not None and not row.conditional:
+                mdd.setdefault(m, []).append(interval.mdd)
+    return {
+        "reference": result.reference, "resamples": resamples, "rng_seed": seed,
+        "level": level, "power": POWER,
+        "method": "bootstrap over scenes shared by every row (paired), percentile interval "
+                  "with Hesterberg's small-sample expansion; for rows with 2+ seeds a "
+                  "t-distributed seed level (paired seed by seed for rows with the same seeds); "
+                  "trajbench.evaluation.statistics",
+        "pooled_seed_std": spread,
+        "mdd": {m: {"median": float(np.median(v)), "min": min(v), "max": max(v)}
+                for m, v in mdd.items()},
+    }
