@@ -123,6 +123,11 @@ def test_json_keeps_intervals_resamples_and_seed(tmp_path):
     assert row["vs_reference"]["min_fde_k6"]["resamples"] == 1000
     assert row["interval"]["min_fde_k6"]["low"] < row["mean"]["min_fde_k6"]
     assert "samples" not in row
+    summary = row["seed_summary"]["min_fde_k6"]  # n, mean, ddof-1 std and the t-interval
+    values = np.array(row["values"]["min_fde_k6"])
+    assert summary["n"] == 3 and summary["std"] == pytest.approx(values.std(ddof=1))
+    half = 4.302652729911275 * values.std(ddof=1) / np.sqrt(3)  # t(0.975, 2 df)
+    assert summary["low"] == pytest.approx(values.mean() - half)
 
 
 def test_paper_scale_rows_say_whether_the_published_number_is_inside_their_interval():

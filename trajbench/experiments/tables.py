@@ -20,7 +20,7 @@ import torch
 from tabulate import tabulate
 
 from trajbench.evaluation.results import dumps_strict
-from trajbench.evaluation.statistics import Interval, ScenarioValues
+from trajbench.evaluation.statistics import Interval, ScenarioValues, seed_summary
 from trajbench.io import atomic_write_text
 from trajbench.precision import cpu_info
 
@@ -116,6 +116,8 @@ class TableResult:
             row["mean"] = {m: r.mean(m) for m in self.metrics}
             row["std"] = {m: r.std(m) for m in self.metrics}
             row["std_ddof"] = 1
+            row["seed_summary"] = {m: seed_summary(r.values[m]).to_dict()
+                                   for m in self.metrics if r.values.get(m)}
             row["seeds"] = {m: sorted(r.samples[m]) for m in self.metrics if m in r.samples}
             row["interval"] = {m: i.to_dict() for m, i in r.intervals.items()}
             row["vs_reference"] = {m: i.to_dict() for m, i in r.vs_reference.items()}
