@@ -16,10 +16,11 @@ SCENES = np.array([f"s{i:03d}" for i in range(120)])
 
 
 def _row(label: str, predictor: str, offset: float, seeds: int, rng: np.random.Generator,
-         published: float | None = None) -> RowResult:
+         published: float | None = None, trained: bool = True) -> RowResult:
     """A row whose per-scene minFDE6 is a shared scene difficulty plus `offset`, a per-seed
     shift (std 0.05) and per-scene noise."""
-    row = RowResult(label, predictor, published={"min_fde_k6": published} if published else {})
+    row = RowResult(label, predictor, published={"min_fde_k6": published} if published else {},
+                    trained=trained)
     difficulty = np.random.default_rng(7).gamma(2.0, 1.0, len(SCENES))
     for seed in range(seeds):
         values = difficulty + offset + rng.normal(0, 0.05) + rng.normal(0, 0.3, len(SCENES))
@@ -31,7 +32,7 @@ def _row(label: str, predictor: str, offset: float, seeds: int, rng: np.random.G
 def _table(seeds: int = 3, comparable: bool = False) -> TableResult:
     rng = np.random.default_rng(0)
     rows = [
-        _row("Constant velocity (floor)", "constant_velocity", 2.0, 1, rng),
+        _row("Constant velocity (floor)", "constant_velocity", 2.0, 1, rng, trained=False),
         _row("Worse", "dgfnet_scene_base", 0.5, seeds, rng),
         _row("Close", "dgfnet_sff", 0.005, seeds, rng),
         _row("DGFNet", "dgfnet", 0.0, seeds, rng, published=2.0),
@@ -71,6 +72,7 @@ def test_markdown_has_the_reference_column_and_the_lines_under_the_table():
     worse = table.rows[1].vs_reference["min_fde_k6"]
     assert worse.describe() in text and worse.describe().endswith(" worse")
     assert "| reference " in text
+    assert "(n=1)" not in text  # the parameter-free floor has no seeds to count
     std = pooled_seed_std(table.rows[1:4], "min_fde_k6")
     assert std is not None and std[1] == 3
     assert f"minFDE6 {std[0]:.3f}" in text  # the pooled seed spread

@@ -249,7 +249,7 @@ def aggregate(ctx: AggregateContext, setup: ReproduceSetup,
     rows = []
     for row in spec.rows:
         mine = [j for j in ctx.jobs if j.serves(row)]
-        result = RowResult(row.label, row.predictor)
+        result = RowResult(row.label, row.predictor, trained=any(j.trains for j in mine))
         if row.published:
             entry = published.get(row.published)
             if entry is None:

@@ -65,6 +65,8 @@ class RowResult:
     #: scenarios only, conditional on the seeds that ran (an ensemble of the reference's seeds,
     #: one of its members)
     conditional: bool = False
+    #: the row's jobs train (False: a parameter-free row, evaluated once: no seeds to count)
+    trained: bool = True
     #: per metric, ``value - reference value`` with its interval (`verdicts.add_statistics`)
     vs_reference: dict[str, Interval] = field(default_factory=dict)
     #: per metric, the interval of this row's own value (`verdicts.add_statistics`)
@@ -161,7 +163,8 @@ def markdown_rows(result: TableResult) -> list[list[str]]:
             n = len(r.values.get(m, []))
             if mean is not None and std is not None:
                 ours += f" ± {_fmt(std, m)}"
-            if mean is not None and seeds is not None and n != seeds and not r.conditional:
+            if (mean is not None and seeds is not None and n != seeds and r.trained
+                    and not r.conditional):
                 ours += f" (n={n})"
             paper = r.published.get(m)
             diff = None if mean is None or paper is None else mean - paper

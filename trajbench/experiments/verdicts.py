@@ -73,7 +73,7 @@ def pooled_seed_std(rows: list[RowResult], metric: str) -> tuple[float, int] | N
     num, den, used = 0.0, 0, 0
     for row in rows:
         values = row.values.get(metric, [])
-        if len(values) >= 2 and not row.conditional:
+        if len(values) >= 2 and row.trained and not row.conditional:
             num += float(np.var(values, ddof=1)) * (len(values) - 1)
             den += len(values) - 1
             used += 1
@@ -107,7 +107,7 @@ def statistics_lines(result: TableResult, resamples: int, seed: int, level: floa
         f"are paired seed by seed). A difference is **better** / **worse** when its whole "
         f"interval is below / above 0 (lower is better for every metric here), otherwise "
         f"**not resolved**: the data cannot tell the rows apart."]
-    learned = [r for r in result.rows if r.predictor != "constant_velocity"]
+    learned = [r for r in result.rows if r.trained]
     spread = []
     for m in metrics:
         pooled = pooled_seed_std(learned, m)
@@ -187,7 +187,7 @@ def _paper_line(result: TableResult) -> str:
 
 def summary(result: TableResult, resamples: int, seed: int, level: float) -> dict[str, Any]:
     """What the JSON keeps of the statistics besides the per-row intervals."""
-    learned = [r for r in result.rows if r.predictor != "constant_velocity"]
+    learned = [r for r in result.rows if r.trained]
     metrics = _metrics(result)
     spread = {m: p[0] for m in metrics if (p := pooled_seed_std(learned, m)) is not None}
     mdd: dict[str, list[float]] = {}
