@@ -62,7 +62,7 @@ from __future__ import annotations
 import functools
 import math
 from collections.abc import Iterator, Mapping, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -345,9 +345,10 @@ def _weighted(weights: np.ndarray, sums: np.ndarray) -> np.ndarray:
 class Interval:
     """The estimate and `level` interval of a row's value or of ``row - reference``.
 
-    ``sources``: ``"scenarios"`` (one seed, or a comparison conditional on the seeds) or
-    ``"seeds and scenarios"``; ``paired``: whether the two rows were paired seed by seed (None
-    for a single row). `mdd`: the minimum detectable difference; `seeds_to_resolve` (module
+    ``sources``: ``"scenarios"`` (one seed, or a comparison conditional on the seeds),
+    ``"seeds and scenarios"``, or, for a one-seed row against a several-seed one, ``"scenarios
+    and the <side>'s seeds (...)"``; ``paired``: whether the two rows were paired seed by seed
+    (None for a single row). `mdd`: the minimum detectable difference; `seeds_to_resolve` (module
     docstring)."""
 
     estimate: float
@@ -366,7 +367,6 @@ class Interval:
     resolve_note: str | None = None
     #: False for the interval of one row's value (no verdict: nothing to compare with)
     comparison: bool = True
-    extra: dict[str, Any] = field(default_factory=dict)
 
     @property
     def finite(self) -> bool:
@@ -398,7 +398,7 @@ class Interval:
                 "resamples": self.resamples, "rng_seed": self.rng_seed,
                 "interval": "percentile bootstrap, Hesterberg-expanded; seed level: t",
                 "mdd": self.mdd, "mdd_power": POWER, "seeds_to_resolve": self.seeds_to_resolve,
-                "resolve_note": self.resolve_note, **self.extra}
+                "resolve_note": self.resolve_note}
 
     def describe(self, digits: int = 3) -> str:
         """``+0.123 [+0.050, +0.196] worse`` (a row's own interval: ``2.117 [1.950, 2.284]``)."""
