@@ -153,6 +153,17 @@ def cpu_info() -> CpuInfo:
     return parse_cpuinfo(text, capability)
 
 
+def machine_description() -> str:
+    """This machine in words: CPU (model, torch capability, bf16 flags), torch threads and the
+    GPUs (results headers, and each training epoch's log)."""
+    import torch
+
+    text = f"{cpu_info().describe()}; {torch.get_num_threads()} torch threads"
+    if torch.cuda.is_available():
+        text += f", {torch.cuda.device_count()} x {torch.cuda.get_device_name(0)}"
+    return text
+
+
 def device_type(device: str | torch.device) -> str:
     """``"cuda"`` / ``"cpu"`` / ... of a device or device name (``auto``: CUDA if available)."""
     import torch

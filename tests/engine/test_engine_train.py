@@ -55,6 +55,12 @@ def test_training_run_writes_every_output(reference_run: Path):
     assert metrics["best_epoch"] == briers.index(min(briers))
     assert metrics["best"]["brier_min_fde_k6"] == min(briers)
     assert metrics["final_epoch"] == 2 and metrics["final"] == metrics["history"][-1]["val"]
+    # the machine that trained it (every epoch's log names it; the history leaves it out)
+    from trajbench.precision import machine_description
+
+    assert metrics["hardware"] == [machine_description()]
+    assert all(x["hardware"] == machine_description() for x in epochs)
+    assert all("hardware" not in h for h in metrics["history"])
     assert set(json.loads((reference_run / "val_last.json").read_text())) == {"1", "2", "3", "4"}
     best = load_checkpoint(reference_run / "best.pt")
     assert best["epoch"] == metrics["best_epoch"] + 1

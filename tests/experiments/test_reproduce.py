@@ -56,6 +56,10 @@ def test_every_table_runs_at_a_tiny_size(table, workdir):
         assert "Learned rows beating the constant-velocity floor on brier-minFDE6" in text
         assert data["header"]["training_revisions"].endswith(f"({len(trained)} runs)")
         assert "torch capability" in data["header"]["hardware"]
+        from trajbench.precision import machine_description
+
+        assert data["header"]["training_hardware"] == \
+            f"{machine_description()} ({len(trained)} runs)"
         for metric in ("min_fde_k6", "brier_min_fde_k6"):  # learning curves beside the table
             assert (md.parent / f"{md.stem}-{metric}.png").stat().st_size > 1000
     if table == "efficiency":

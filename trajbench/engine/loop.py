@@ -76,7 +76,7 @@ from trajbench.features.config import FeatureConfig
 from trajbench.forecast import Predictor
 from trajbench.io import atomic_write_text, remove_stale_temp_files
 from trajbench.locks import LockedError, hold
-from trajbench.precision import autocast, upcast
+from trajbench.precision import autocast, machine_description, upcast
 from trajbench.precision import resolve as resolve_precision
 from trajbench.registry import build_adapter
 from trajbench.revision import git_revision
@@ -252,8 +252,11 @@ def _finish(run_dir: Path, spec: RunSpec, state: TrainState, seconds: float) -> 
         "non_finite_epochs": non_finite_epochs(history),
         "final_epoch": final["epoch"] if final else None, "final": final["val"] if final else None,
         "train_loss_final": history[-1]["train_loss"] if history else None,
-        "history": [{k: v for k, v in h.items() if k != "seconds"} for h in history],
+        "history": [{k: v for k, v in h.items() if k not in ("seconds", "hardware")}
+                    for h in history],
         "seconds": seconds,
+        #: the machines that trained it (one unless a resume moved it), from the epoch logs
+        "hardware": list(dict.fromkeys(h["hardware"] for h in history if h.get("hardware"))),
     }
     atomic_write_text(run_dir / "metrics.json", dumps_strict(metrics, indent=2))
     atomic_write_text(run_dir / "DONE", run_hash(spec) + "\n")
@@ -523,6 +526,7 @@ def _run_epoch(ctx: TrainContext, state: TrainState, epoch: int) -> dict[str, An
             for k, v in val.metrics.items():
                 ctx.board.add_scalar(f"val/{k}", v, epoch)
     summary["best_epoch"] = state.best["epoch"]
+    summary["hardware"] = machine_description()  # a resumed run may change machines
     summary["seconds"] = time.perf_counter() - t_epoch
     summary["val_scenarios"] = val.scenarios if (val is not None and info.is_main) else None
     resumed, ctx.resumed_from = ctx.resumed_from, None

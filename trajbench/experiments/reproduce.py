@@ -340,6 +340,24 @@ def training_revisions(jobs: list[Job]) -> str | None:
     return ", ".join(f"{rev} ({n} run{'s' * (n != 1)})" for rev, n in sorted(counts.items()))
 
 
+def training_hardware(jobs: list[Job]) -> str | None:
+    """The machines the table's training runs were trained on (``metrics.json`` ``hardware``,
+    several joined by `` + `` for a run that a resume moved), with run counts; ``not
+    recorded`` for runs trained before trajbench recorded it; None when no finished job
+    trains."""
+    counts: dict[str, int] = {}
+    for job in jobs:
+        path = job.run_dir / "metrics.json"
+        if not job.trains or not path.is_file():
+            continue
+        machines = json.loads(path.read_text()).get("hardware") or ["not recorded"]
+        key = " + ".join(machines)
+        counts[key] = counts.get(key, 0) + 1
+    if not counts:
+        return None
+    return ", ".join(f"{hw} ({n} run{'s' * (n != 1)})" for hw, n in sorted(counts.items()))
+
+
 def _header(ctx: AggregateContext, setup: ReproduceSetup) -> dict[str, Any]:
     scale, source = setup.scale, ctx.source
     seeds = setup.seeds or ctx.spec.seeds
@@ -359,9 +377,10 @@ def _header(ctx: AggregateContext, setup: ReproduceSetup) -> dict[str, Any]:
         "precision": precision_header(setup.planned_precision, ctx.jobs),
         "device": setup.device,
         "runs": len(ctx.jobs),
-        "hardware": hardware(),
+        "hardware": hardware(),  # where the table was aggregated
         "git_revision": git_revision(),
         "training_revisions": training_revisions(ctx.jobs),
+        "training_hardware": training_hardware(ctx.jobs),
         "date": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         "scale_note": scale.note or None,
         "caveat": ctx.spec.caveat,

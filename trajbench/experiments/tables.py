@@ -16,13 +16,12 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-import torch
 from tabulate import tabulate
 
 from trajbench.evaluation.results import dumps_strict
 from trajbench.evaluation.statistics import Interval, ScenarioValues, seed_summary
 from trajbench.io import atomic_write_text
-from trajbench.precision import cpu_info
+from trajbench.precision import machine_description
 
 #: how metric names appear in table headers
 METRIC_LABELS = {
@@ -266,7 +265,4 @@ def write_table(result: TableResult, out_dir: Path, stem: str) -> tuple[Path, Pa
 
 def hardware() -> str:
     """CPU (model, torch capability, bf16 flags), thread count and GPUs, in words."""
-    text = f"{cpu_info().describe()}; {torch.get_num_threads()} torch threads"
-    if torch.cuda.is_available():
-        text += f", {torch.cuda.device_count()} x {torch.cuda.get_device_name(0)}"
-    return text
+    return machine_description()
