@@ -96,8 +96,10 @@ SMOKE_NOTE = ("Smoke size (128 train scenes in batches of 4: 32 optimiser steps 
               "batch 16: use the `small` scale to compare rows.")
 
 SMALL_NOTE = ("Small size (2,048 train scenes, 128 optimiser steps an epoch, 640 a row, map radius "
-              "20 m) ranks the rows on synthetic data from one seed; it is not the paper's "
-              "protocol, and a ranking from one seed can change with the seed or the CPU kind.")
+              "20 m) compares the rows on synthetic data; it is not the paper's protocol. Which "
+              "differences its seeds and 256 val scenes resolve is in the Δ column and the "
+              "lines under the table; with one seed per row the intervals leave out seed noise, "
+              "and a ranking can change with the seed or the CPU kind.")
 
 SCALES = {
     # smoke: minutes on 2 CPU cores; the reference shape (warm-up 5e-5 → 5e-4, decay) compressed
