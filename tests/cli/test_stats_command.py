@@ -132,8 +132,9 @@ def test_a_two_seed_input_has_a_seed_level(evals, tmp_path, capsys):
     assert row["metrics"]["min_ade_k6"]["interval"]["sources"] == "seeds and scenarios"
     assert data["inputs"][1]["metrics"]["min_ade_k6"]["interval"]["sources"] == "scenarios"
     # the one-seed input brings no seed term of its own, and the pair says so
-    assert data["pairs"][0]["metrics"]["min_ade_k6"]["sources"].startswith(
-        "scenarios and the reference's seeds (the other side has one seed")
+    assert data["pairs"][0]["metrics"]["min_ade_k6"]["sources"] == (
+        "seeds and scenarios (the one-seed side's seed spread taken as the other side's)")
+    assert data["pairs"][0]["metrics"]["min_ade_k6"]["paired"] is False
     assert any(line.startswith("| both ") and "seeds and scenarios" in line
                for line in text.splitlines())
 
@@ -182,17 +183,15 @@ def test_published_says_whether_the_paper_lies_in_the_interval(evals, capsys):
     head = lines.index("published av2.single_agent: DGFNet paper (RA-L 2025), AV2 single-agent "
                        "test (av2 test)")
     check = lines[head + 1]
-    assert check.startswith("  cv min_fde_k6: paper 1.350, ours 6.637 [")
-    # constant velocity is far from DGFNet: the paper's number is outside its interval
-    assert check.endswith("differs from the paper (only meaningful when the data and protocol "
-                          "are the paper's: AV2 test, full protocol; this input is av2 val, 19 "
-                          "scenarios)")
+    # the paper measured the test split: no verdict on a val run
+    assert check == ("  cv min_fde_k6: paper 1.350, ours 6.637: the paper's numbers are not "
+                     "comparable (the paper measured AV2 test, this input is av2 val)")
     code, text, _ = _stats(capsys, str(evals["cv"]), str(evals["fast"]), "--published",
                            "ablation.dgfnet", "--metrics", "min_fde_k6")
     assert code == 0
     (line,) = [x for x in text.splitlines() if x.startswith("  fast min_fde_k6: paper 0.892, "
-                                                           "ours 6.659 [")]
-    assert line.endswith("]: the paper's numbers are not comparable (the paper measured AV1 "
+                                                           "ours 6.659")]
+    assert line.endswith(": the paper's numbers are not comparable (the paper measured AV1 "
                          "val, this input is av2 val)")
 
 

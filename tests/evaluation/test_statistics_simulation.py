@@ -127,7 +127,7 @@ def test_coverage_three_paired_seeds() -> None:
 
 
 def test_coverage_different_seed_sets() -> None:
-    """(c) Rows with different seed sets (3 vs 5 seeds): each row has its own seed term."""
+    """(c) Rows with different seed sets (3 vs 5 seeds): one Welch-Satterthwaite seed term."""
     intervals = _experiments(lambda rng: _rows(rng, ((0, 1, 2), (3, 4, 5, 6, 7))),
                              data_seed=103)
     assert all(x.paired is False and x.sources == "seeds and scenarios" for x in intervals)
@@ -267,3 +267,47 @@ def test_coverage_of_a_miss_indicator() -> None:
 
     truth = _miss_rate(LAMBDA[0], False) - _miss_rate(LAMBDA[1], False)
     _check_coverage(_experiments(make, data_seed=108), truth, "miss indicator")
+
+
+# --- few scenes (the hard-samples subsets) and a one-seed row against three seeds ---------------
+
+
+def _small_rows(rng: np.random.Generator, scenes: int, seeds: tuple[tuple[int, ...], ...],
+                seed_sd: float) -> tuple[Row, Row]:
+    """The module's model (no shared seed effect) over `scenes` scenes."""
+    ids = np.array([f"s{i:04d}" for i in range(scenes)])
+    u = rng.gamma(2.0, 1.0, scenes)
+    rows: list[Row] = []
+    for r, row_seeds in enumerate(seeds):
+        row: Row = {}
+        for i in row_seeds:
+            x = (u * (1 + G[r]) + MU[r] + rng.normal(0.0, seed_sd)
+                 + rng.gamma(1.0, 0.5, scenes) - 0.5)
+            row[i] = ScenarioValues(ids, x, np.ones(scenes))
+        rows.append(row)
+    return rows[0], rows[1]
+
+
+@pytest.mark.parametrize("scenes", [3, 13])
+def test_coverage_on_the_few_scenes_of_a_hard_subset(scenes: int) -> None:
+    """3 and 13 scenes (the top 1 % and 5 % of 256): the small-sample expansion keeps the
+    percentile interval at 95 ± 2 % (unexpanded it is far narrower at 3 scenes)."""
+    rng = np.random.default_rng(300 + scenes)
+    intervals = []
+    for e in range(EXPERIMENTS):
+        row, reference = _small_rows(rng, scenes, ((0,), (0,)), 0.0)
+        intervals.append(compare_rows(row, reference, Bootstrap(scenes, RESAMPLES, seed=e)))
+    _check_coverage(intervals, TRUE_GAP, f"{scenes} scenes, one seed")
+
+
+def test_coverage_of_a_one_seed_row_against_three_seeds() -> None:
+    """A learned row with one finished seed against a 3-seed reference, the same seed spread:
+    it borrows the reference's spread (said in `sources`) and keeps 95 ± 2 %."""
+    rng = np.random.default_rng(404)
+    intervals = []
+    for e in range(EXPERIMENTS):
+        row, reference = _small_rows(rng, SCENES, ((0,), (1, 2, 3)), 0.2)
+        intervals.append(compare_rows(row, reference, Bootstrap(SCENES, RESAMPLES, seed=e)))
+    assert intervals[0].sources == ("seeds and scenarios (the one-seed side's seed spread "
+                                    "taken as the other side's)")
+    _check_coverage(intervals, TRUE_GAP, "1 seed against 3 seeds, borrowed spread")

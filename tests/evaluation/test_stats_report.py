@@ -140,7 +140,9 @@ def test_seeds_come_from_the_provenance_else_the_position(evals, tmp_path):
         load_inputs([f"{s3},{again}", str(evals["cv"])])
     report = build_report([f"mine={s3},{s5}", str(evals["cv"])], metrics=["min_ade_k6"])
     assert report.intervals["mine"]["min_ade_k6"].sources == "seeds and scenarios"
-    assert report.pairs[0][2]["min_ade_k6"].sources.startswith("scenarios and the reference's")
+    # the one-seed input borrows the two-seed input's seed spread, and the pair says so
+    assert report.pairs[0][2]["min_ade_k6"].sources == (
+        "seeds and scenarios (the one-seed side's seed spread taken as the other side's)")
 
 
 def test_refusals_are_one_line(evals, tmp_path):
@@ -188,22 +190,33 @@ def test_a_limited_evaluation_covers_other_scenarios(evals):
 
 
 def test_published_checks(evals):
-    report = build_report([str(evals["cv"]), str(evals["fast"])], metrics=["min_fde_k6"])
-    value = report.intervals["cv"]["min_fde_k6"]
-    inside = {"source": "s", "dataset": "av2", "split": "val", "min_fde_k6": value.estimate}
-    checks = published_checks(report.inputs, report.intervals, report.metrics, inside)
-    assert [c.verdict for c in checks] == ["consistent with the paper"] * 2
-    assert "only meaningful when the data and protocol are the paper's: AV2 val" \
+    """A published number against the spread of one run of ours (2+ seeds), on the same
+    dataset and split only."""
+    from trajbench.evaluation.statistics import published_check
+
+    report = build_report([f"two={evals['cv']},{evals['fast']}", str(evals["cv"])],
+                          metrics=["min_fde_k6"])
+    values = report.values["two"]["min_fde_k6"]
+    verdict, low, high = published_check(list(values.values()), 0.0)
+    assert low is not None and high is not None
+    mean = sum(values.values()) / 2
+    inside = {"source": "s", "dataset": "av2", "split": "val", "min_fde_k6": mean}
+    checks = published_checks(report.inputs, report.values, report.metrics, inside)
+    assert [c.verdict for c in checks] == ["consistent with the paper",
+                                           "not checkable with one seed"]
+    assert (checks[0].low, checks[0].high) == (low, high) and checks[1].low is None
+    assert "only meaningful under the paper's protocol (full recipe) on AV2 val" \
         in checks[0].caveat
-    outside = {**inside, "min_fde_k6": value.high + 1}
-    checks = published_checks(report.inputs, report.intervals, report.metrics, outside)
+    outside = {**inside, "min_fde_k6": high + 0.01}
+    checks = published_checks(report.inputs, report.values, report.metrics, outside)
     assert checks[0].verdict == "differs from the paper"
-    av1 = {**inside, "dataset": "av1"}
-    checks = published_checks(report.inputs, report.intervals, report.metrics, av1)
-    assert checks[0].verdict == "the paper's numbers are not comparable"
-    assert checks[0].caveat == "the paper measured AV1 val, this input is av2 val"
+    for other in ({**inside, "dataset": "av1"}, {**inside, "split": "test"}):
+        checks = published_checks(report.inputs, report.values, report.metrics, other)
+        assert checks[0].verdict == "the paper's numbers are not comparable"
+        assert checks[0].caveat == (f"the paper measured {other['dataset'].upper()} "
+                                    f"{other['split']}, this input is av2 val")
     multi = build_report([str(evals["cv"]), str(evals["fast"])], protocol="av2_multi",
                          metrics=["avg_min_fde_k6"])
     named = {"source": "s", "dataset": "av2", "split": "test", "avg_min_fde": 1.68}
-    (check, _) = published_checks(multi.inputs, multi.intervals, multi.metrics, named)
+    (check, _) = published_checks(multi.inputs, multi.values, multi.metrics, named)
     assert check.metric == "avg_min_fde_k6" and check.published == 1.68

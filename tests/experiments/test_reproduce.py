@@ -112,7 +112,9 @@ def _check_ensemble_table(result, data, text: str, md: Path) -> None:
                                 Bootstrap(gain.scenarios), seed_level=False)
     assert f"[{gain.low:+.3f}, {gain.high:+.3f}]" in text and "paired bootstrap over the" in text
     assert data["reference"] == "DGFNet (single model)"
-    assert best.conditional and best.vs_reference["min_fde_k6"].sources == "scenarios"
+    # the best / worst seed were picked on this split: no verdict
+    assert best.conditional and "min_fde_k6" not in best.vs_reference
+    assert best.no_verdict["min_fde_k6"] == "the best seed on this split"
     assert "## The ensemble's knobs" in text
     assert (md.parent / f"{md.stem}-knobs.png").stat().st_size > 1000
     # AV1-format data: the AV1 h5 is written, read back and scored again; AV2 is refused
@@ -135,17 +137,20 @@ def _check_hard_samples_table(result, data, text: str) -> None:
                 assert cell["own_ranking"] >= cell["ranked_by"] - 1e-12
     assert "## The same subsets ranked by each row's own errors" in text
     assert data["subset_sizes"] == {f"top{p}pct": 1 for p in range(1, 6)}  # ceil(k % of 4)
-    # every row against the ranking row, on each subset's own scenes (here 1 scene: a single
-    # scene's difference, whose interval is a point: the expansion of 1 scene is 1)
-    assert data["reference"] == "LaneGCN"
+    # every row against DGFNet on each subset's own scenes; here a subset is 1 scene: no
+    # interval ("not computable"); the ranking row gets no verdict on the subsets it chose
+    assert data["reference"] == "DGFNet"
     rows = {r.label: r for r in result.rows}
-    for label in ("Agent-Base", "DGFNet"):
-        top = rows[label].vs_reference["min_fde_k6_top1pct"]
-        assert top.scenarios == 1
-        assert top.estimate == pytest.approx(rows[label].mean("min_fde_k6_top1pct")
-                                             - rows["LaneGCN"].mean("min_fde_k6_top1pct"))
-        assert rows[label].vs_reference["min_fde_k6"].scenarios == 4
-    assert "Δ vs LaneGCN (95 % CI)" in text
+    top = rows["Agent-Base"].vs_reference["min_fde_k6_top1pct"]
+    assert top.scenarios == 1 and top.verdict == "not computable"
+    assert top.estimate == pytest.approx(rows["Agent-Base"].mean("min_fde_k6_top1pct")
+                                         - rows["DGFNet"].mean("min_fde_k6_top1pct"))
+    whole = rows["LaneGCN"].vs_reference["min_fde_k6"]  # all 4 scenes: a real comparison
+    assert whole.scenarios == 4 and whole.verdict != "not computable"
+    assert "min_fde_k6_top1pct" not in rows["LaneGCN"].vs_reference
+    assert rows["LaneGCN"].no_verdict["min_fde_k6_top1pct"] == "its own errors chose these scenes"
+    assert "Δ vs DGFNet (95 % CI)" in text
+    assert "no verdict (its own errors chose these scenes)" in text
 
 
 def test_reproduce_resumes_after_kill(workdir, tmp_path):

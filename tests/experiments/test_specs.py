@@ -55,6 +55,26 @@ def test_bad_specs_name_the_file(tmp_path):
         load_table("no_such_table")
 
 
+def test_every_table_declares_its_reference_row(tmp_path):
+    expected = {"ablation": "DGFNet", "efficiency": "DGFNet", "ensemble": "DGFNet (single model)",
+                "hard_samples": "DGFNet", "loss_weights": "alpha 0.7 / lambda 0.2 (default)",
+                "tau": "tau = 5 (default)"}
+    for name, label in expected.items():
+        spec = load_table(name)
+        assert spec.reference == label and spec.row(label)
+    bad = tmp_path / "bad.toml"
+    rows = ('[[rows]]\nlabel = "a"\npredictor = "dgfnet"\n'
+            '[[rows]]\nlabel = "b"\npredictor = "lanegcn"\n')
+    bad.write_text(f'reference = "zzz"\nmetrics = ["min_fde_k6"]\n{rows}')
+    with pytest.raises(SpecError, match=r"bad.toml: reference 'zzz' must be one of the rows"):
+        load_table(bad)
+    # a hard-samples table cannot compare against the row whose own errors chose the subsets
+    bad.write_text(f'kind = "hard_samples"\nrank_by = "b"\nreference = "b"\n'
+                   f'metrics = ["min_fde_k6"]\n{rows}')
+    with pytest.raises(SpecError, match=r"reference 'b' is the ranking row"):
+        load_table(bad)
+
+
 def test_the_ensemble_table_shows_members_floor_and_knobs():
     spec = load_table("ensemble")
     assert [(r.predictor, r.member, r.ensemble) for r in spec.rows] == [

@@ -50,8 +50,12 @@ def test_every_row_gets_the_interval_and_verdict_the_statistics_module_gives():
     boot = Bootstrap(len(SCENES), 2000, 3)
     ref = rows["DGFNet"].samples["min_fde_k6"]
     for label in ("Constant velocity (floor)", "Worse", "Close"):
-        expected = compare_rows(rows[label].samples["min_fde_k6"], ref, boot)
+        # a parameter-free one-seed row borrows no seed spread: it has no seed noise
+        expected = compare_rows(rows[label].samples["min_fde_k6"], ref, boot,
+                                borrow_seed_spread=rows[label].trained)
         assert rows[label].vs_reference["min_fde_k6"] == expected
+        assert expected.estimate == pytest.approx(rows[label].mean("min_fde_k6")
+                                                  - rows["DGFNet"].mean("min_fde_k6"), abs=1e-12)
         assert rows[label].intervals["min_fde_k6"] == row_interval(
             rows[label].samples["min_fde_k6"], boot)
     assert rows["Worse"].vs_reference["min_fde_k6"].verdict == "worse"
@@ -92,15 +96,26 @@ def test_one_seed_per_row_says_the_intervals_cover_scenario_noise_only():
 
 
 def test_unresolved_gaps_get_the_seeds_that_would_resolve_them():
-    table = _table()
+    """A 0.2 m gap under a seed spread of 0.3 m and little scene noise: 3 seeds cannot resolve
+    it, more can; the estimate is in the lines under the table."""
+    rng = np.random.default_rng(11)
+    base = np.random.default_rng(7).gamma(2.0, 1.0, len(SCENES))
+    rows = []
+    for label, offset in (("Close", 0.2), ("DGFNet", 0.0)):
+        row = RowResult(label, "dgfnet")
+        for seed, shift in enumerate((0.3, -0.3, 0.05)):
+            sample = ScenarioValues.of_means(SCENES, base + offset + shift * (label == "Close")
+                                             + rng.normal(0, 0.01, len(SCENES)))
+            row.add_sample("min_fde_k6", seed, sample.value, sample)
+        rows.append(row)
+    table = TableResult("t", "T", ["min_fde_k6"], rows,
+                        {"seeds": 3, "dataset": "synthetic", "scale": "small"})
     add_statistics(table, "DGFNet", resamples=2000)
-    close = table.rows[2].vs_reference["min_fde_k6"]
-    if close.seeds_to_resolve is not None:
-        assert close.seeds_to_resolve > 3
-        assert f"Close on minFDE6 ({close.estimate:+.3f}): about {close.seeds_to_resolve}" \
-            in to_markdown(table)
-    else:  # the scene noise alone is wider than a 0.005 m gap: more scenes, not seeds
-        assert "more scenes, not seeds" in (close.resolve_note or "")
+    close = table.rows[0].vs_reference["min_fde_k6"]
+    assert close.verdict == "not resolved" and close.sources == "seeds and scenarios"
+    assert close.seeds_to_resolve is not None and close.seeds_to_resolve > 3
+    assert f"Close on minFDE6 ({close.estimate:+.3f}): about {close.seeds_to_resolve} seeds " \
+        "per row" in to_markdown(table)
 
 
 def test_conditional_rows_are_compared_on_the_scenes_only():
@@ -132,13 +147,31 @@ def test_json_keeps_intervals_resamples_and_seed(tmp_path):
     assert summary["low"] == pytest.approx(values.mean() - half)
 
 
-def test_paper_scale_rows_say_whether_the_published_number_is_inside_their_interval():
-    table = _table(comparable=True)
-    add_statistics(table, "DGFNet", resamples=1000)
-    interval = table.rows[3].intervals["min_fde_k6"]
-    inside = interval.low <= 2.0 <= interval.high
-    word = "consistent with the paper" if inside else "differs from the paper"
-    assert f"DGFNet minFDE6 {word}" in to_markdown(table)
+def test_paper_scale_rows_say_whether_the_published_number_is_inside_their_spread():
+    """At paper scale: the published number against the prediction interval of one run of
+    ours (seed spread, mean ± t s sqrt(1 + 1/n))."""
+    for published, word in ((None, "consistent with the paper"), (50.0, "differs from the paper")):
+        table = _table(comparable=True)
+        dgfnet = table.rows[3]
+        dgfnet.published = {"min_fde_k6": published or dgfnet.mean("min_fde_k6")}
+        add_statistics(table, "DGFNet", resamples=500)
+        assert f"DGFNet minFDE6 {word}" in to_markdown(table)
+    one = _table(seeds=1, comparable=True)
+    add_statistics(one, "DGFNet", resamples=500)
+    assert "DGFNet minFDE6 not checkable with one seed (2.000)" in to_markdown(one)
+
+
+def test_rows_without_a_verdict_or_with_an_error_say_why():
+    table = _table()
+    table.rows[1].no_verdict["min_fde_k6"] = "the best seed on this split"
+    table.rows[2].add_sample("min_fde_k6", 9, 1.0, "x.json: the per-scenario values of "
+                             "min_fde_k6 give 1.0, the overall number is 2.0")
+    add_statistics(table, "DGFNet", resamples=500)
+    text = to_markdown(table)
+    assert "no verdict (the best seed on this split)" in text
+    assert "min_fde_k6" not in table.rows[1].vs_reference
+    assert "**Not compared** (the number stands; its interval could not be computed): Close " \
+        "minFDE6: x.json: the per-scenario values" in text
 
 
 def test_no_reference_row_gives_own_intervals_only():

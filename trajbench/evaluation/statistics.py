@@ -30,7 +30,8 @@ two levels:
   distributions are close to symmetric (BCa's acceleration is of order skewness / sqrt(S)), and
   because BCa has no counterpart for the seed level below; the expansion corrects the percentile
   interval's known narrowness on the 3-13-scene subsets of the hard-samples table. The
-  simulation tests (tests/evaluation/test_statistics_simulation.py) measure the coverage.
+  simulation tests (tests/evaluation/test_statistics_simulation.py) measure the coverage, at
+  200 scenes and at 3 and 13.
 * **seeds** (rows with 2+ seeds): resampling 2-5 seeds with replacement understates their spread
   (the bootstrap variance is (n - 1) / n of the sample variance, and its percentiles have normal
   width where a t with n - 1 degrees of freedom is 2.2x wider at n = 3), so the seed level adds
@@ -39,13 +40,18 @@ two levels:
   scenario bootstrap when scenario noise does. Rows with the **same seeds** are paired seed by
   seed (``s`` is the std of the per-seed differences); otherwise the two rows' terms make one
   t draw with ``se^2 = s_a^2 / n_a + s_b^2 / n_b`` and Welch-Satterthwaite degrees of freedom.
-  A one-seed row against a several-seed row brings no seed term of its own (`Interval.sources`
-  says so: its own seed noise is not in the interval).
+  A one-seed learned row against a several-seed row borrows the other row's seed spread
+  (``s^2 (1 + 1/n)``, n - 1 df; `Interval.sources` says so); a parameter-free row, which has no
+  seed noise, does not (``borrow_seed_spread=False``). Seeds are paired only where they are
+  real seed numbers (``pair_seeds``). Fewer than 2 scenes: not computable.
   ``s^2`` already holds the seed-by-scene interaction (the scenario noise that one seed has and
   the others do not share), so the scenario level keeps only the part the seeds share (its
   resampling variance less the interaction, estimated from the covariances between seeds'
   resamples) instead of counting the interaction twice. A one-seed row has no seed level: its
   interval covers scenario noise only, and says so (`Interval.sources`).
+
+**Published numbers**: `published_check` asks whether a published run lies within the spread
+of one run of ours (the prediction interval over seeds; same scenes, so no scene noise).
 
 **Verdicts** (lower is better for every metric we report): ``better`` when the whole interval of
 ``row - reference`` is below 0, ``worse`` when above, ``not resolved`` otherwise, ``not
@@ -81,6 +87,7 @@ REPRODUCE_TOLERANCE = 1e-9
 #: the most seeds per row `seeds_to_resolve` looks at
 MAX_SEEDS = 1000
 
+#: what `Interval.verdict` says of a comparison
 VERDICTS = ("better", "worse", "not resolved", "not computable")
 
 
@@ -181,7 +188,12 @@ def has_scenario_values(scores: Mapping[str, Any], metric: str) -> bool:
         return False
     if metric.startswith("actor_mr_pooled_k"):
         return "actor_mr_" + metric[len("actor_mr_pooled_"):] in per and "num_scored" in per
-    return metric in per or f"track_sum_{metric}" in per
+    if f"track_sum_{metric}" in per:
+        return True
+    if scores.get("protocol") in ("av1", "av2") and scores.get("num_tracks") is not None and \
+            int(scores["num_tracks"]) != len(per["scenario_ids"]):
+        return False  # a mean over more tracks than the focal ones, scored before track sums
+    return metric in per
 
 
 def _same(a: float, b: float) -> bool:
@@ -243,6 +255,24 @@ def seed_summary(values: Sequence[float], level: float = LEVEL) -> SeedSummary:
     std = float(x.std(ddof=1))
     half = float(scipy_stats.t.ppf(0.5 + level / 2, x.size - 1)) * std / math.sqrt(x.size)
     return SeedSummary(int(x.size), mean, std, mean - half, mean + half, level)
+
+
+def published_check(values: Sequence[float], published: float,
+                    level: float = LEVEL) -> tuple[str, float | None, float | None]:
+    """Whether a published number, one run of the same protocol on the same scenes, is within
+    the spread of one run of ours: ``(verdict, low, high)`` of the `level` prediction interval
+    over our per-seed `values`, ``mean ± t_{n-1} s sqrt(1 + 1/n)`` (the scenes are the same, so
+    scene noise does not enter; the seed spread does, twice: ours and the paper's run).
+    ``verdict``: ``consistent with the paper`` / ``differs from the paper``, or ``not
+    checkable with one seed`` (no spread measured: low and high None)."""
+    x = np.asarray(values, dtype=np.float64)
+    if x.size < 2 or not np.all(np.isfinite(x)):
+        return "not checkable with one seed" if x.size < 2 else "not computable", None, None
+    half = (float(scipy_stats.t.ppf(0.5 + level / 2, x.size - 1)) * float(x.std(ddof=1))
+            * math.sqrt(1 + 1 / x.size))
+    low, high = float(x.mean()) - half, float(x.mean()) + half
+    inside = low <= published <= high
+    return ("consistent with the paper" if inside else "differs from the paper"), low, high
 
 
 # ------------------------------------------------------------------------------ bootstrap
@@ -440,10 +470,12 @@ def row_interval(row: Mapping[int, ScenarioValues], bootstrap: Bootstrap | None 
     point = _point(samples)
     (stats,) = boot.statistics([samples])
     with_seeds = seed_level and len(seeds) > 1
-    groups = [(stats, point)] if with_seeds else []
+    groups = [(stats, point, 1.0)] if with_seeds else []
     with np.errstate(invalid="ignore"):
         resampled, _, _ = _two_level(float(point.mean()), stats.mean(axis=1), groups, boot,
                                      len(ids))
+    if len(ids) < 2:  # one scene: no spread to resample
+        resampled = np.full(boot.resamples, np.nan)
     lo, hi, mdd = _quantiles(resampled, boot.level)
     return Interval(float(point.mean()), lo, hi, boot.level,
                     "seeds and scenarios" if with_seeds else "scenarios", (len(seeds),),
@@ -451,14 +483,16 @@ def row_interval(row: Mapping[int, ScenarioValues], bootstrap: Bootstrap | None 
 
 
 def _two_level(estimate: float, scenario_stat: np.ndarray,
-               groups: Sequence[tuple[np.ndarray, np.ndarray]], boot: Bootstrap,
+               groups: Sequence[tuple[np.ndarray, np.ndarray, float]], boot: Bootstrap,
                num_scenarios: int) -> tuple[np.ndarray, np.ndarray, list[tuple[float, int]]]:
     """``(resampled [B], scenario part [B], seed terms (s / sqrt(n), n))`` of a two-level
     interval.
 
     `scenario_stat [B]`: the estimate recomputed under each resample's scenario weights;
-    `groups`: ``(resampled per seed [B, n], per-seed values [n])`` of each seed term (a row's
-    seeds, or the per-seed differences of two paired rows). The seed level adds
+    `groups`: ``(resampled per seed [B, n], per-seed values [n], inflation)`` of each seed term
+    (a row's seeds, or the per-seed differences of two paired rows; the term's ``s / sqrt(n)``
+    is multiplied by the inflation, ``sqrt(1 + n)`` where a one-seed row borrows this row's
+    spread: ``s^2 (1 / n + 1)``, still n - 1 df). The seed level adds
     ``se * T_df`` with ``se^2 = sum s^2 / n`` over the groups and ``df`` = n - 1 for one group,
     Welch-Satterthwaite's for two (one t draw: independent t draws per row would be Fisher's
     fiducial interval, measured at 98 % coverage for 3 against 5 seeds). Each ``s^2`` already
@@ -471,14 +505,14 @@ def _two_level(estimate: float, scenario_stat: np.ndarray,
     total = float(np.var(deviation)) if np.all(np.isfinite(deviation)) else float("nan")
     shared = total
     terms: list[tuple[float, int]] = []
-    for per_seed, point in groups:
+    for per_seed, point, inflation in groups:
         n = len(point)
         if np.all(np.isfinite(per_seed)):
             cov = np.atleast_2d(np.cov(per_seed, rowvar=False))
             own = float(np.mean(np.diag(cov)))
             across = float((cov.sum() - np.trace(cov)) / (n * (n - 1)))
             shared -= max(0.0, own - across) / n
-        terms.append((float(point.std(ddof=1)) / math.sqrt(n), n))
+        terms.append((inflation * float(point.std(ddof=1)) / math.sqrt(n), n))
     seed_part = np.zeros(boot.resamples)
     if terms:
         variance = sum(se ** 2 for se, _ in terms)
@@ -495,13 +529,18 @@ def _two_level(estimate: float, scenario_stat: np.ndarray,
 
 def compare_rows(row: Mapping[int, ScenarioValues], reference: Mapping[int, ScenarioValues],
                  bootstrap: Bootstrap | None = None, seed_level: bool = True,
-                 paired_scenarios: bool = True) -> Interval:
+                 paired_scenarios: bool = True, pair_seeds: bool = True,
+                 borrow_seed_spread: bool = True) -> Interval:
     """The interval of ``value(row) - value(reference)`` (each the mean over its seeds): the
     paired scenario bootstrap plus, with `seed_level`, the seed level, paired seed by seed when
-    both rows have the same seeds (module docstring). `seed_level=False` conditions on the seeds
-    that ran (e.g. an ensemble against its own members). `paired_scenarios=False` resamples the
-    reference's scenes independently of the row's (and does not pair seeds): what ignoring the
-    pairing would give, for comparison only."""
+    both rows have the same seeds and `pair_seeds` (False where the seed numbers are only
+    positions), module docstring. With `borrow_seed_spread`, a one-seed side against a
+    several-seed side is given the other side's seed spread (an assumption that `sources`
+    states; False for a parameter-free row, which has no seed noise). `seed_level=False`
+    conditions on the seeds that ran (e.g. an ensemble against its own members).
+    `paired_scenarios=False` resamples the reference's scenes independently of the row's (and
+    does not pair seeds): what ignoring the pairing would give, for comparison only. Fewer
+    than 2 scenes: not computable."""
     seeds_a, a = _row_matrix(row)
     seeds_b, b = _row_matrix(reference)
     named = {f"row seed {s}": x for s, x in zip(seeds_a, a, strict=True)}
@@ -514,53 +553,67 @@ def compare_rows(row: Mapping[int, ScenarioValues], reference: Mapping[int, Scen
         sa, sb = boot.statistics([a, b])
     else:
         (sa,), (sb,) = boot.statistics([a]), replace(boot, seed=boot.seed + 1).statistics([b])
-    paired = paired_scenarios and seeds_a == seeds_b and len(seeds_a) > 1
-    groups: list[tuple[np.ndarray, np.ndarray]] = []
+    paired = paired_scenarios and pair_seeds and seeds_a == seeds_b and len(seeds_a) > 1
+    borrowed = (seed_level and borrow_seed_spread and not paired
+                and sorted((len(pa), len(pb)))[0] == 1 and max(len(pa), len(pb)) > 1)
+    groups: list[tuple[np.ndarray, np.ndarray, float]] = []
     if seed_level and paired:
-        groups.append((sa - sb, pa - pb))
+        groups.append((sa - sb, pa - pb, 1.0))
     elif seed_level:
-        groups += [(s, p) for s, p in ((sa, pa), (sb, pb)) if len(p) > 1]
+        for stats, point in ((sa, pa), (sb, pb)):
+            if len(point) > 1:
+                groups.append((stats, point, math.sqrt(1 + len(point)) if borrowed else 1.0))
     with np.errstate(invalid="ignore"):
         resampled, scenario_part, seed_sd = _two_level(
             estimate, sa.mean(axis=1) - sb.mean(axis=1), groups, boot, len(ids))
+    if len(ids) < 2:  # one scene: no spread to resample
+        resampled = np.full(boot.resamples, np.nan)
     lo, hi, mdd = _quantiles(resampled, boot.level)
-    sources = _sources(seed_level, len(seeds_a), len(seeds_b))
+    sources = _sources(seed_level, len(seeds_a), len(seeds_b), borrowed)
     interval = Interval(estimate, lo, hi, boot.level, sources, (len(seeds_a), len(seeds_b)),
                         len(ids), boot.resamples, boot.seed, paired if seed_level else False,
-                        mdd)
+                        mdd, resolve_note="one scene: no interval" if len(ids) < 2 else None)
     if interval.verdict != "not resolved":
         return interval
     needed, note = _seeds_to_resolve(estimate, scenario_part, seed_sd, boot.level)
     return Interval(**{**interval.__dict__, "seeds_to_resolve": needed, "resolve_note": note})
 
 
-def _sources(seed_level: bool, n_row: int, n_reference: int) -> str:
+def _sources(seed_level: bool, n_row: int, n_reference: int, borrowed: bool) -> str:
     """What a comparison's interval covers, in words (`Interval.sources`)."""
     if not seed_level or (n_row < 2 and n_reference < 2):
         return "scenarios"
     if n_row >= 2 and n_reference >= 2:
         return "seeds and scenarios"
+    if borrowed:
+        return ("seeds and scenarios (the one-seed side's seed spread taken as the other "
+                "side's)")
     side = "reference" if n_reference >= 2 else "row"
-    return (f"scenarios and the {side}'s seeds (the other side has one seed: its own seed "
-            f"noise is not in the interval)")
+    return (f"scenarios and the {side}'s seeds (the other side has one seed and no seed noise "
+            f"of its own in the interval)")
 
 
 def _seeds_to_resolve(gap: float, scenario_part: np.ndarray, seed_sd: list[tuple[float, int]],
                       level: float) -> tuple[int | None, str | None]:
-    """Seeds per row at which ``sqrt(h_scen^2 + sum (t_{n-1} s sqrt(n_now / n))^2)`` falls
-    below ``|gap|`` (`Interval.seeds_to_resolve`), with the reason when there is none."""
+    """Seeds per row, more than the row has now, at which ``sqrt(h_scen^2 + sum (t_{n-1} se
+    sqrt(n_now / n))^2)`` falls below ``|gap|`` (`Interval.seeds_to_resolve`; ``h_scen``: the
+    scenario level's reach on the side toward zero), with the reason when there is none."""
     if not seed_sd:
         return None, "seed noise not measured (one seed per row)"
     if not np.all(np.isfinite(scenario_part)):
         return None, "not computable (non-finite values)"
-    lo, hi = np.quantile(scenario_part, [0.5 - level / 2, 0.5 + level / 2])
-    h_scen = float(hi - lo) / 2
+    # the scenario level's reach toward zero (the side of the interval that decides)
+    if gap > 0:
+        h_scen = -float(np.quantile(scenario_part, 0.5 - level / 2))
+    else:
+        h_scen = float(np.quantile(scenario_part, 0.5 + level / 2))
     if h_scen >= abs(gap):
         return None, "scenario noise alone is wider than the gap: more scenes, not seeds"
     n = np.arange(2, MAX_SEEDS + 1)
     t = _t_quantiles(level)
     seed_half = sum((t * se * math.sqrt(n_now) / np.sqrt(n)) ** 2 for se, n_now in seed_sd)
-    ok = np.flatnonzero(np.sqrt(h_scen ** 2 + seed_half) < abs(gap))
+    now = max(n_now for _, n_now in seed_sd)
+    ok = np.flatnonzero((np.sqrt(h_scen ** 2 + seed_half) < abs(gap)) & (n > now))
     if len(ok):
         return int(n[ok[0]]), None
     return None, f"more than {MAX_SEEDS} seeds"

@@ -49,6 +49,7 @@ from trajbench.evaluation.statistics import (
     StatisticsError,
     check_same_scenarios,
     compare_rows,
+    published_check,
     row_interval,
     scenario_values,
 )
@@ -345,20 +346,24 @@ def _check_conventions(inputs: Sequence[StatsInput], protocol: str) -> None:
 
 @dataclass
 class PublishedCheck:
-    """An input's interval of one metric beside a published number."""
+    """An input's per-seed values of one metric beside a published number: the prediction
+    interval of one run (`trajbench.evaluation.statistics.published_check`; None with one
+    seed) and the verdict."""
 
     label: str
     metric: str
     published: float
-    interval: Interval
+    estimate: float
+    low: float | None
+    high: float | None
     verdict: str
     caveat: str
 
     def to_dict(self) -> dict[str, Any]:
         return {"input": self.label, "metric": self.metric, "published": self.published,
-                "low": self.interval.low, "high": self.interval.high,
-                "estimate": self.interval.estimate, "verdict": self.verdict,
-                "caveat": self.caveat}
+                "estimate": self.estimate, "low": self.low, "high": self.high,
+                "interval": "prediction interval of one run over the seeds", "verdict":
+                self.verdict, "caveat": self.caveat}
 
 
 @dataclass
@@ -448,7 +453,10 @@ class StatsReport:
             return [head, f"  no published value for {', '.join(self.metrics)} in this entry"]
         return [head] + [
             f"  {c.label} {c.metric}: paper {c.published:.{DIGITS}f}, ours "
-            f"{c.interval.describe(DIGITS)}: {c.verdict} ({c.caveat})" for c in self.published]
+            f"{c.estimate:.{DIGITS}f}"
+            + ("" if c.low is None or c.high is None
+               else f" (one run: [{c.low:.{DIGITS}f}, {c.high:.{DIGITS}f}])")
+            + f": {c.verdict} ({c.caveat})" for c in self.published]
 
     def to_dict(self) -> dict[str, Any]:
         """The ``--json`` document (strict JSON through `dumps_strict`)."""
@@ -544,12 +552,13 @@ def _samples(inputs: Sequence[StatsInput], protocol: str,
     return rows
 
 
-def published_checks(inputs: Sequence[StatsInput], intervals: Mapping[str, Mapping[str,
-                     Interval]], metrics: Sequence[str],
-                     entry: Mapping[str, Any]) -> list[PublishedCheck]:
+def published_checks(inputs: Sequence[StatsInput],
+                     values: Mapping[str, Mapping[str, Mapping[int, float]]],
+                     metrics: Sequence[str], entry: Mapping[str, Any]) -> list[PublishedCheck]:
     """Per input and metric with a published value in `entry` (the exact name, else without
-    the ``_k6`` suffix, as the AV2 multi-world entry names them): whether the number lies in the
-    input's interval. Synthetic data, or another dataset than the paper's, get no verdict."""
+    the ``_k6`` suffix, as the AV2 multi-world entry names them): whether the number lies in
+    the spread of one run of the input (`published_check`: its per-seed `values`, 2+ seeds).
+    Synthetic data, or another dataset or split than the paper's, get no verdict."""
     paper = f"{str(entry.get('dataset', '?')).upper()} {entry.get('split', '?')}"
     out = []
     for item in inputs:
@@ -560,18 +569,27 @@ def published_checks(inputs: Sequence[StatsInput], intervals: Mapping[str, Mappi
             value = entry.get(key)
             if isinstance(value, bool) or not isinstance(value, int | float):
                 continue
-            iv = intervals[item.label][m]
-            if run.dataset == "synthetic" or run.dataset != entry.get("dataset"):
+            seeds = list(values[item.label][m].values())
+            estimate = sum(seeds) / len(seeds)
+            low: float | None = None
+            high: float | None = None
+            if run.dataset == "synthetic" or run.dataset != entry.get("dataset") or \
+                    run.split != entry.get("split"):
                 why = ("synthetic data" if run.dataset == "synthetic"
                        else f"the paper measured {paper}, this input is {data}")
                 verdict, caveat = "the paper's numbers are not comparable", why
             else:
-                inside = iv.finite and iv.low <= float(value) <= iv.high
-                verdict = "consistent with the paper" if inside else "differs from the paper"
-                caveat = (f"only meaningful when the data and protocol are the paper's: {paper}, "
-                          f"full protocol; this input is {data}, {iv.scenarios} scenarios")
-            out.append(PublishedCheck(item.label, m, float(value), iv, verdict, caveat))
+                verdict, low, high = published_check(seeds, float(value))
+                caveat = (f"only meaningful under the paper's protocol (full recipe) on "
+                          f"{paper}; this input: {len(seeds)} seed(s), {data}")
+            out.append(PublishedCheck(item.label, m, float(value), estimate, low, high, verdict,
+                                      caveat))
     return out
+
+
+def _pairable(a: StatsInput, b: StatsInput) -> bool:
+    """Seeds are paired only where both inputs record them (positions are not seeds)."""
+    return a.seed_source == "recorded" and b.seed_source == "recorded"
 
 
 def build_report(texts: Sequence[str], *, metrics: Sequence[str] | None = None,
@@ -601,13 +619,14 @@ def build_report(texts: Sequence[str], *, metrics: Sequence[str] | None = None,
         for earlier in inputs[:j]:
             pairs.append((later.label, earlier.label,
                           {m: compare_rows(samples[m][later.label], samples[m][earlier.label],
-                                           boot) for m in names}))
+                                           boot, pair_seeds=_pairable(later, earlier))
+                           for m in names}))
     report = StatsReport(inputs, chosen, names, first.num_scenarios, resamples, seed, level,
                          intervals, values, pairs)
     if published is not None:
         report.published_key, entry = published[0], dict(published[1])
         report.published_entry = entry
-        report.published = published_checks(inputs, intervals, names, entry)
+        report.published = published_checks(inputs, values, names, entry)
     return report
 
 

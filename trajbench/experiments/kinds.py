@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from trajbench.evaluation.results import EvalMetrics
+from trajbench.evaluation.statistics import ScenarioValues
 from trajbench.experiments.jobs import DataSource, Job
 from trajbench.experiments.specs import Row, TableSpec
 from trajbench.experiments.tables import RowResult, TableResult
@@ -111,6 +112,8 @@ class EnsembleKind(TableKind):
             super().fill(ctx, row, result, done)
             result.label = f"{row.label} (seed {done[0].seed})"
             result.conditional = True  # one of the reference's own seeds
+            result.no_verdict = {m: f"the {row.member} seed on this split"
+                                 for m in ctx.spec.metrics}
             return
         if not row.ensemble:
             super().fill(ctx, row, result, done)
@@ -196,6 +199,10 @@ class HardSamplesKind(TableKind):
         labels = [r.label for r in spec.rows]
         if spec.rank_by not in labels:
             return f"rank_by {spec.rank_by!r} must be one of the rows {labels}"
+        if spec.reference == spec.rank_by:
+            return (f"reference {spec.reference!r} is the ranking row: its own errors chose the "
+                    f"subsets, so a difference from it on them is biased (regression to the "
+                    f"mean); name another row")
         return None
 
     def describe(self, spec: TableSpec) -> str:
@@ -207,8 +214,6 @@ class HardSamplesKind(TableKind):
         if ranked is None:
             result.status = f"pending (needs the {ctx.spec.rank_by} runs to rank scenes)"
             return
-        from trajbench.evaluation.statistics import ScenarioValues
-
         ids, subsets = ranked
         for job, metrics in _job_metrics(done):
             values = metrics.aligned(ids)
@@ -218,7 +223,9 @@ class HardSamplesKind(TableKind):
                 key = f"min_fde_k6_top{p:g}pct"
                 chosen = idx.numpy()
                 result.add_sample(key, job.seed, float(values[chosen].mean()),
-                                  whole.take(np.searchsorted(whole.scenario_ids, ids[chosen])))
+                                  ScenarioValues.of_means(ids[chosen], values[chosen]))
+                if row.label == ctx.spec.rank_by:  # its own errors chose these scenes
+                    result.no_verdict[key] = "its own errors chose these scenes"
 
     def finish(self, ctx: AggregateContext, result: TableResult, stem: Path) -> list[Path]:
         """The subsets ranked by every row's own per-scene minFDE6 (first seed), beside the
@@ -307,15 +314,23 @@ def _job_metrics(done: list[Job]) -> list[tuple[Job, EvalMetrics]]:
     return [(j, m) for j, m in ((j, j.metrics()) for j in done) if m is not None]
 
 
-def _sample(scores: dict[str, Any], metric: str, source: str) -> Any:
+def _sample(scores: dict[str, Any], metric: str, source: str) -> ScenarioValues | str | None:
     """The run sample of `metric` (`trajbench.evaluation.statistics.scenario_values`), None
-    when the scores hold no per-scenario values of it; values that do not reproduce the
-    overall number raise (an interval of the wrong values would be plausible and wrong)."""
-    from trajbench.evaluation.statistics import has_scenario_values, scenario_values
+    when the scores hold no per-scenario values of it, and the one-line reason when they do
+    not reproduce the overall number (an interval of the wrong values would be plausible and
+    wrong: the row keeps its number and says why it has no interval)."""
+    from trajbench.evaluation.statistics import (
+        StatisticsError,
+        has_scenario_values,
+        scenario_values,
+    )
 
     if not has_scenario_values(scores, metric):
         return None
-    return scenario_values(scores, metric, source)
+    try:
+        return scenario_values(scores, metric, source)
+    except StatisticsError as exc:
+        return str(exc)
 
 
 def latency_ms(model, source: DataSource, workdir: Path) -> float | None:

@@ -175,7 +175,7 @@ class TableSpec:
     knobs: EnsembleKnobs | None = None
     path: Path | None = None
     #: the label of the row every other row is compared with (Δ vs reference, 95 % interval,
-    #: verdict); hard-samples tables default to their ranking row
+    #: verdict; None: no comparisons); never a hard-samples table's ranking row
     reference: str | None = None
 
     def row(self, label: str) -> Row:
@@ -231,8 +231,7 @@ def load_table(name_or_path: str | Path, folder: Path = LEADERBOARDS) -> TableSp
             caveat=raw.get("caveat"),
             knobs=_knobs(raw["knobs"], path) if "knobs" in raw else None,
             path=path,
-            reference=raw.get("reference", raw.get("rank_by")
-                              if raw.get("kind") == "hard_samples" else None),
+            reference=raw.get("reference"),
         )
     except KeyError as exc:
         raise SpecError(f"{path}: missing required key {exc}") from exc

@@ -70,6 +70,11 @@ class RowResult:
     vs_reference: dict[str, Interval] = field(default_factory=dict)
     #: per metric, the interval of this row's own value (`verdicts.add_statistics`)
     intervals: dict[str, Interval] = field(default_factory=dict)
+    #: per metric, why this row gets no verdict against the reference (it was selected on
+    #: these data: the hard-samples ranking row on its subsets, an ensemble's best / worst seed)
+    no_verdict: dict[str, str] = field(default_factory=dict)
+    #: per metric, why its intervals could not be computed (one line each, under the table)
+    statistics_errors: dict[str, str] = field(default_factory=dict)
 
     def mean(self, metric: str) -> float | None:
         v = self.values.get(metric)
@@ -84,10 +89,13 @@ class RowResult:
         return float(math.sqrt(sum((x - m) ** 2 for x in v) / (len(v) - 1)))
 
     def add_sample(self, metric: str, seed: int, value: float,
-                   sample: ScenarioValues | None) -> None:
-        """One seed's value of `metric` and, where it has them, its per-scenario values."""
+                   sample: ScenarioValues | str | None) -> None:
+        """One seed's value of `metric` and, where it has them, its per-scenario values (a
+        string: why they cannot be used, kept in `statistics_errors`)."""
         self.values.setdefault(metric, []).append(float(value))
-        if sample is not None:
+        if isinstance(sample, str):
+            self.statistics_errors[metric] = sample
+        elif sample is not None:
             self.samples.setdefault(metric, {})[seed] = sample
 
 
@@ -113,7 +121,7 @@ class TableResult:
                "header": self.header, "reference": self.reference, "rows": [], **self.extra}
         for r in self.rows:
             row = {k: v for k, v in asdict(r).items()
-                   if k not in ("samples", "vs_reference", "intervals")}
+                   if k not in ("samples", "vs_reference", "intervals")}  # (own keys below)
             row["mean"] = {m: r.mean(m) for m in self.metrics}
             row["std"] = {m: r.std(m) for m in self.metrics}
             row["std_ddof"] = 1
@@ -188,6 +196,10 @@ def _compared(result: TableResult) -> set[str]:
 def _vs_reference_cell(result: TableResult, row: RowResult, metric: str) -> str:
     if row.label == result.reference:
         return "reference"
+    if metric in row.no_verdict:
+        return f"no verdict ({row.no_verdict[metric]})"
+    if metric in row.statistics_errors:
+        return "not computable (see below)"
     interval = row.vs_reference.get(metric)
     return "-" if interval is None else interval.describe(3)
 

@@ -23,7 +23,10 @@ from trajbench.evaluation.statistics import (
     RESAMPLES,
     Bootstrap,
     Interval,
+    ScenarioValues,
+    StatisticsError,
     compare_rows,
+    published_check,
     row_interval,
 )
 from trajbench.experiments.tables import RowResult, TableResult, metric_label
@@ -46,7 +49,7 @@ def add_statistics(result: TableResult, reference: str | None, resamples: int = 
 
     ref = next((r for r in result.rows if r.label == reference), None)
     result.reference = reference if ref is not None and ref.samples else None
-    groups: dict[int, list[list[Any]]] = {}
+    groups: dict[int, list[list[ScenarioValues]]] = {}
     for row in result.rows:
         for seeds in row.samples.values():
             group = [seeds[s] for s in sorted(seeds)]
@@ -58,11 +61,16 @@ def add_statistics(result: TableResult, reference: str | None, resamples: int = 
             size = next(iter(seeds.values())).num_scenarios
             row.intervals[metric] = row_interval(seeds, bootstrap(size),
                                                  seed_level=not row.conditional)
-            if ref is None or row is ref or metric not in ref.samples:
+            if ref is None or row is ref or metric not in ref.samples or \
+                    metric in row.no_verdict:
                 continue
-            row.vs_reference[metric] = compare_rows(seeds, ref.samples[metric],
-                                                    bootstrap(size),
-                                                    seed_level=not row.conditional)
+            one_seed = row if len(seeds) == 1 else ref
+            try:
+                row.vs_reference[metric] = compare_rows(
+                    seeds, ref.samples[metric], bootstrap(size), seed_level=not row.conditional,
+                    borrow_seed_spread=one_seed.trained)
+            except StatisticsError as exc:  # e.g. rows scored on different scenarios
+                row.statistics_errors[metric] = str(exc)
     result.statistics_lines = statistics_lines(result, resamples, seed, level)
     result.extra["statistics"] = summary(result, resamples, seed, level)
 
@@ -95,7 +103,9 @@ def statistics_lines(result: TableResult, resamples: int, seed: int, level: floa
     """The Markdown lines under the table (module docstring)."""
     metrics = _metrics(result)
     if not metrics:
-        return []
+        errors = [f"{r.label} {metric_label(m)}: {text}" for r in result.rows
+                  for m, text in r.statistics_errors.items()]
+        return ["**Not compared**: " + "; ".join(errors) + "."] if errors else []
     pct = f"{100 * level:g} %"
     sizes = sorted({i.scenarios for r in result.rows for i in r.intervals.values()})
     scenes = " / ".join(str(s) for s in sizes)
@@ -147,6 +157,11 @@ def statistics_lines(result: TableResult, resamples: int, seed: int, level: floa
                      "spread and gap stay as measured): " + "; ".join(unresolved) + ".")
     if result.header.get("comparable_with_paper"):
         lines.append(_paper_line(result))
+    errors = [f"{r.label} {metric_label(m)}: {text}" for r in result.rows
+              for m, text in r.statistics_errors.items()]
+    if errors:
+        lines.append("**Not compared** (the number stands; its interval could not be "
+                     "computed): " + "; ".join(errors) + ".")
     return lines
 
 
@@ -170,19 +185,20 @@ def _resolve_text(row: RowResult, metric: str) -> str:
 
 
 def _paper_line(result: TableResult) -> str:
-    """Per row and metric with a published number: inside the row's interval or not."""
+    """Per row and metric with a published number: inside the spread of one run of ours
+    (`trajbench.evaluation.statistics.published_check`) or not."""
     parts = []
     for row in result.rows:
         for m, published in row.published.items():
-            interval = row.intervals.get(m)
-            if interval is None or not interval.finite:
+            values = row.values.get(m)
+            if not values or not row.trained:
                 continue
-            word = ("consistent with the paper" if interval.low <= published <= interval.high
-                    else "differs from the paper")
-            parts.append(f"{row.label} {metric_label(m)} {word} ({published:.3f} against "
-                         f"[{interval.low:.3f}, {interval.high:.3f}])")
-    return "**Against the published numbers** (the paper's value inside the row's interval " \
-           "over seeds and scenes): " + ("; ".join(parts) if parts else "no row to check") + "."
+            verdict, low, high = published_check(values, published)
+            where = "" if low is None else f" against [{low:.3f}, {high:.3f}]"
+            parts.append(f"{row.label} {metric_label(m)} {verdict} ({published:.3f}{where})")
+    return ("**Against the published numbers** (the paper's value inside the 95 % prediction "
+            "interval of one run, from the seed spread: mean ± t s sqrt(1 + 1/n); same scenes, "
+            "so no scene noise): " + ("; ".join(parts) if parts else "no row to check") + ".")
 
 
 def summary(result: TableResult, resamples: int, seed: int, level: float) -> dict[str, Any]:
