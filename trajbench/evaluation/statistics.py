@@ -87,6 +87,11 @@ REPRODUCE_TOLERANCE = 1e-9
 #: the most seeds per row `seeds_to_resolve` looks at
 MAX_SEEDS = 1000
 
+#: the method in one line (results files' JSON, `Interval.to_dict`)
+METHOD = ("bootstrap over the scenes, the same resamples for every row and seed (a difference is "
+          "paired scene by scene); percentile interval with Hesterberg's small-sample expansion; "
+          "rows with 2+ seeds add a t-distributed seed level (paired seed by seed for the same "
+          "seeds, Welch-Satterthwaite otherwise); trajbench.evaluation.statistics")
 #: what `Interval.verdict` says of a comparison
 VERDICTS = ("better", "worse", "not resolved", "not computable")
 
@@ -307,6 +312,9 @@ class Bootstrap:
         if not 0.5 < self.level < 1:
             raise StatisticsError(f"level must be in (0.5, 1), got {self.level}")
 
+    # `precompute` keeps its results in the instance's __dict__, not in a field: a field would
+    # be copied by dataclasses.replace, and a Bootstrap with another seed would read them
+
     def weight_blocks(self) -> Iterator[np.ndarray]:
         """``[b, S]`` float64 multinomial scenario weights (each row sums to S), block by block;
         the same sequence on every call."""
@@ -426,7 +434,7 @@ class Interval:
                 "sources": self.sources,
                 "paired": self.paired, "seeds": list(self.seeds), "scenarios": self.scenarios,
                 "resamples": self.resamples, "rng_seed": self.rng_seed,
-                "interval": "percentile bootstrap, Hesterberg-expanded; seed level: t",
+                "method": METHOD,
                 "mdd": self.mdd, "mdd_power": POWER, "seeds_to_resolve": self.seeds_to_resolve,
                 "resolve_note": self.resolve_note}
 

@@ -19,6 +19,7 @@ import numpy as np
 
 from trajbench.evaluation.statistics import (
     LEVEL,
+    METHOD,
     POWER,
     RESAMPLES,
     Bootstrap,
@@ -215,10 +216,7 @@ def summary(result: TableResult, resamples: int, seed: int, level: float) -> dic
     return {
         "reference": result.reference, "resamples": resamples, "rng_seed": seed,
         "level": level, "power": POWER,
-        "method": "bootstrap over scenes shared by every row (paired), percentile interval "
-                  "with Hesterberg's small-sample expansion; for rows with 2+ seeds a "
-                  "t-distributed seed level (paired seed by seed for rows with the same seeds); "
-                  "trajbench.evaluation.statistics",
+        "method": METHOD,
         "pooled_seed_std": spread,
         "mdd": {m: {"median": float(np.median(v)), "min": min(v), "max": max(v)}
                 for m, v in mdd.items()},
