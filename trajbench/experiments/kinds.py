@@ -258,8 +258,9 @@ class HardSamplesKind(TableKind):
         result.extra["subset_sizes"] = {f"top{p:g}pct": len(by_ranker[p])
                                         for p in ctx.spec.percents}
         result.sections.append("\n".join([
-            f"**Subset sizes** (scenes, of {len(ids)}): {sizes}. Small subsets and one seed per "
-            f"row make these means noisy: read differences between rows as indicative only.",
+            f"**Subset sizes** (scenes, of {len(ids)}): {sizes}. Means over so few scenes are "
+            f"noisy: the Δ column's intervals (bootstrapped on each subset's own scenes) say "
+            f"which differences they resolve, and the ranking row gets no verdict on them.",
             "",
             "## The same subsets ranked by each row's own errors", "",
             f"Each cell: mean minFDE6 over the row's own hardest k % of scenes (ranked by its own "
