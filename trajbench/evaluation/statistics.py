@@ -92,8 +92,6 @@ METHOD = ("bootstrap over the scenes, the same resamples for every row and seed 
           "paired scene by scene); percentile interval with Hesterberg's small-sample expansion; "
           "rows with 2+ seeds add a t-distributed seed level (paired seed by seed for the same "
           "seeds, Welch-Satterthwaite otherwise); trajbench.evaluation.statistics")
-#: what `Interval.verdict` says of a comparison
-VERDICTS = ("better", "worse", "not resolved", "not computable")
 
 
 class StatisticsError(ValueError):
@@ -563,7 +561,7 @@ def compare_rows(row: Mapping[int, ScenarioValues], reference: Mapping[int, Scen
         (sa,), (sb,) = boot.statistics([a]), replace(boot, seed=boot.seed + 1).statistics([b])
     paired = paired_scenarios and pair_seeds and seeds_a == seeds_b and len(seeds_a) > 1
     borrowed = (seed_level and borrow_seed_spread and not paired
-                and sorted((len(pa), len(pb)))[0] == 1 and max(len(pa), len(pb)) > 1)
+                and min(len(pa), len(pb)) == 1 and max(len(pa), len(pb)) > 1)
     groups: list[tuple[np.ndarray, np.ndarray, float]] = []
     if seed_level and paired:
         groups.append((sa - sb, pa - pb, 1.0))

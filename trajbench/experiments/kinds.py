@@ -306,13 +306,13 @@ KINDS: dict[str, TableKind] = {k.name: k for k in (RowsKind(), EnsembleKind(),
                                                     HardSamplesKind(), EfficiencyKind())}
 
 
-def _all_metrics(done: list[Job]) -> list[EvalMetrics]:
-    return [m for m in (j.metrics() for j in done) if m is not None]
-
-
 def _job_metrics(done: list[Job]) -> list[tuple[Job, EvalMetrics]]:
     """``(job, its metrics)`` of the finished jobs, each metrics.json read once."""
     return [(j, m) for j, m in ((j, j.metrics()) for j in done) if m is not None]
+
+
+def _all_metrics(done: list[Job]) -> list[EvalMetrics]:
+    return [m for _, m in _job_metrics(done)]
 
 
 def _sample(scores: dict[str, Any], metric: str, source: str) -> ScenarioValues | str | None:

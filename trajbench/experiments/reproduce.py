@@ -32,8 +32,9 @@ from trajbench.experiments.specs import (
     load_published,
     load_table,
 )
-from trajbench.experiments.tables import RowResult, TableResult, hardware, write_table
+from trajbench.experiments.tables import RowResult, TableResult, write_table
 from trajbench.experiments.verdicts import add_statistics
+from trajbench.precision import machine_description
 from trajbench.revision import git_revision
 
 SYNTHETIC_SEED = 0
@@ -377,7 +378,7 @@ def _header(ctx: AggregateContext, setup: ReproduceSetup) -> dict[str, Any]:
         "precision": precision_header(setup.planned_precision, ctx.jobs),
         "device": setup.device,
         "runs": len(ctx.jobs),
-        "hardware": hardware(),  # where the table was aggregated
+        "hardware": machine_description(),  # where the table was aggregated
         "git_revision": git_revision(),
         "training_revisions": training_revisions(ctx.jobs),
         "training_hardware": training_hardware(ctx.jobs),

@@ -21,7 +21,6 @@ from tabulate import tabulate
 from trajbench.evaluation.results import dumps_strict
 from trajbench.evaluation.statistics import Interval, ScenarioValues, seed_summary
 from trajbench.io import atomic_write_text
-from trajbench.precision import machine_description
 
 #: how metric names appear in table headers
 METRIC_LABELS = {
@@ -274,7 +273,3 @@ def write_table(result: TableResult, out_dir: Path, stem: str) -> tuple[Path, Pa
     atomic_write_text(js, dumps_strict(result.to_json(), indent=1))  # strict JSON
     return md, js
 
-
-def hardware() -> str:
-    """CPU (model, torch capability, bf16 flags), thread count and GPUs, in words."""
-    return machine_description()

@@ -23,7 +23,6 @@ from trajbench.evaluation.statistics import (
     POWER,
     RESAMPLES,
     Bootstrap,
-    Interval,
     ScenarioValues,
     StatisticsError,
     compare_rows,
@@ -100,12 +99,25 @@ def _metrics(result: TableResult) -> list[str]:
     return [m for m in result.metrics if any(m in r.samples for r in result.rows)]
 
 
+def _pooled(result: TableResult, metrics: list[str]) -> dict[str, tuple[float, int]]:
+    """`pooled_seed_std` of the trained rows, per metric that has rows with 2+ seeds."""
+    learned = [r for r in result.rows if r.trained]
+    return {m: p for m in metrics if (p := pooled_seed_std(learned, m)) is not None}
+
+
+def _mdds(result: TableResult, metric: str) -> list[float]:
+    """The finite minimum detectable differences against the reference of the rows that are
+    not conditional on the reference's seeds."""
+    return [i.mdd for r in result.rows if (i := r.vs_reference.get(metric)) is not None
+            and i.mdd is not None and math.isfinite(i.mdd) and not r.conditional]
+
+
 def statistics_lines(result: TableResult, resamples: int, seed: int, level: float) -> list[str]:
     """The Markdown lines under the table (module docstring)."""
     metrics = _metrics(result)
+    errors = [f"{r.label} {metric_label(m)}: {text}" for r in result.rows
+              for m, text in r.statistics_errors.items()]
     if not metrics:
-        errors = [f"{r.label} {metric_label(m)}: {text}" for r in result.rows
-                  for m, text in r.statistics_errors.items()]
         return ["**Not compared**: " + "; ".join(errors) + "."] if errors else []
     pct = f"{100 * level:g} %"
     sizes = sorted({i.scenarios for r in result.rows for i in r.intervals.values()})
@@ -118,28 +130,19 @@ def statistics_lines(result: TableResult, resamples: int, seed: int, level: floa
         f"are paired seed by seed). A difference is **better** / **worse** when its whole "
         f"interval is below / above 0 (lower is better for every metric here), otherwise "
         f"**not resolved**: the data cannot tell the rows apart."]
-    learned = [r for r in result.rows if r.trained]
-    spread = []
-    for m in metrics:
-        pooled = pooled_seed_std(learned, m)
-        if pooled is not None:
-            spread.append(f"{metric_label(m)} {pooled[0]:.3f}")
-    if spread:
-        used = max(p[1] for m in metrics if (p := pooled_seed_std(learned, m)) is not None)
+    pooled = _pooled(result, metrics)
+    if pooled:
+        used = max(n for _, n in pooled.values())
+        spread = ", ".join(f"{metric_label(m)} {std:.3f}" for m, (std, _) in pooled.items())
         lines.append(f"**Seed spread** (sample std over seeds, pooled over the {used} learned "
-                     f"rows with 2+ seeds): " + ", ".join(spread) + ".")
+                     f"rows with 2+ seeds): {spread}.")
     else:
         lines.append("**Seed spread: not measured** (one seed per row): the intervals cover "
                      "scenario noise only, and another training seed can move a row by more "
                      "than they show.")
     if result.reference is None:
         return lines
-    mdd = []
-    for m in metrics:
-        values = [i.mdd for r in result.rows if (i := r.vs_reference.get(m)) is not None
-                  and i.mdd is not None and math.isfinite(i.mdd) and not r.conditional]
-        if values:
-            mdd.append(f"{metric_label(m)} {_range(values)}")
+    mdd = [f"{metric_label(m)} {_range(values)}" for m in metrics if (values := _mdds(result, m))]
     seeds = result.header.get("seeds")
     if mdd:
         lines.append(
@@ -158,8 +161,6 @@ def statistics_lines(result: TableResult, resamples: int, seed: int, level: floa
                      "spread and gap stay as measured): " + "; ".join(unresolved) + ".")
     if result.header.get("comparable_with_paper"):
         lines.append(_paper_line(result))
-    errors = [f"{r.label} {metric_label(m)}: {text}" for r in result.rows
-              for m, text in r.statistics_errors.items()]
     if errors:
         lines.append("**Not compared** (the number stands; its interval could not be "
                      "computed): " + "; ".join(errors) + ".")
@@ -204,15 +205,9 @@ def _paper_line(result: TableResult) -> str:
 
 def summary(result: TableResult, resamples: int, seed: int, level: float) -> dict[str, Any]:
     """What the JSON keeps of the statistics besides the per-row intervals."""
-    learned = [r for r in result.rows if r.trained]
     metrics = _metrics(result)
-    spread = {m: p[0] for m in metrics if (p := pooled_seed_std(learned, m)) is not None}
-    mdd: dict[str, list[float]] = {}
-    for m in metrics:
-        for row in result.rows:
-            interval: Interval | None = row.vs_reference.get(m)
-            if interval is not None and interval.mdd is not None and not row.conditional:
-                mdd.setdefault(m, []).append(interval.mdd)
+    spread = {m: std for m, (std, _) in _pooled(result, metrics).items()}
+    mdd = {m: values for m in metrics if (values := _mdds(result, m))}
     return {
         "reference": result.reference, "resamples": resamples, "rng_seed": seed,
         "level": level, "power": POWER,
