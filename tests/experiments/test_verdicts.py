@@ -84,6 +84,18 @@ def test_markdown_has_the_reference_column_and_the_lines_under_the_table():
     assert "**minFDE6 against DGFNet: 2 of 3 rows resolved**" in text
     assert "2,000 resamples, seed 3" in text
     assert "mean ± sample std (ddof 1)" in text
+    assert "experiments at 3 seed(s) per row and these scenes" in text
+
+
+def test_an_incomplete_table_states_the_seeds_its_rows_have():
+    """Rows trained on 2 of the header's 3 seeds: the MDD line says what the rows have."""
+    rng = np.random.default_rng(0)
+    table = _table()
+    table.rows[1] = _row("Worse", "dgfnet_scene_base", 0.5, 2, rng)
+    add_statistics(table, "DGFNet", resamples=500)
+    text = to_markdown(table)
+    assert "at 2-3 seeds per row (as each row's cells say) and these scenes" in text
+    assert "(n=2)" in text
 
 
 def test_one_seed_per_row_says_the_intervals_cover_scenario_noise_only():

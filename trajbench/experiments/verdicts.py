@@ -112,6 +112,17 @@ def _mdds(result: TableResult, metric: str) -> list[float]:
             and i.mdd is not None and math.isfinite(i.mdd) and not r.conditional]
 
 
+def _seeds_text(result: TableResult) -> str:
+    """The seeds the trained rows have: ``"3 seed(s) per row"``, or the range when a table is
+    not complete (``"2-3 seeds per row (as each row's cells say)"``)."""
+    counts = sorted({len(v) for r in result.rows if r.trained for v in r.values.values() if v})
+    if not counts:
+        return f"{result.header.get('seeds')} seed(s) per row"
+    if len(counts) == 1:
+        return f"{counts[0]} seed(s) per row"
+    return f"{counts[0]}-{counts[-1]} seeds per row (as each row's cells say)"
+
+
 def statistics_lines(result: TableResult, resamples: int, seed: int, level: float) -> list[str]:
     """The Markdown lines under the table (module docstring)."""
     metrics = _metrics(result)
@@ -143,11 +154,10 @@ def statistics_lines(result: TableResult, resamples: int, seed: int, level: floa
     if result.reference is None:
         return lines
     mdd = [f"{metric_label(m)} {_range(values)}" for m in metrics if (values := _mdds(result, m))]
-    seeds = result.header.get("seeds")
     if mdd:
         lines.append(
             f"**Minimum detectable difference** against {result.reference} (the true gap "
-            f"resolved in {100 * POWER:g} % of repeated experiments at {seeds} seed(s) per row "
+            f"resolved in {100 * POWER:g} % of repeated experiments at {_seeds_text(result)} "
             f"and these scenes, if the spread stays as measured): " + "; ".join(mdd) + ".")
     headline = [m for m in HEADLINE if m in metrics] or metrics[:2]
     for m in headline:
