@@ -328,10 +328,11 @@ def precision_header(planned: str, jobs: list[Job]) -> str:
 
 def training_revisions(jobs: list[Job]) -> str | None:
     """The code revisions the table's training runs were trained at (``config.json`` runtime
-    ``git_revision``), with run counts; None when no job trains."""
+    ``git_revision``) of its finished training runs, with run counts (a pending or interrupted
+    run is in the status column, not here); None when no finished job trains."""
     counts: dict[str, int] = {}
     for job in jobs:
-        if not job.trains:
+        if not job.trains or not job.is_trained():
             continue
         config = read_config(job.run_dir) or {}
         revision = (config.get("runtime") or {}).get("git_revision") or "not recorded"
