@@ -74,7 +74,8 @@ def av2_gt(av2_root):
 
 #: the longest test files, started first: under ``-n 2 --dist loadfile`` a long file collected
 #: last (the guide runs for ~3 minutes) would otherwise run alone on one worker at the end
-LONGEST_FIRST = ("tests/test_guide.py", "tests/experiments/test_reproduce.py")
+LONGEST_FIRST = ("tests/test_guide.py", "tests/experiments/test_reproduce.py",
+                 "tests/experiments/test_committed_records.py")
 
 
 def pytest_collection_modifyitems(session, config, items) -> None:
