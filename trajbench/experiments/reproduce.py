@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import json
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -307,57 +308,56 @@ def _precision_note(precision: str) -> str:
     return f"{precision} (autocast, fp32 weights and optimiser state; not bit-comparable with fp32)"
 
 
+def _counted(keys: list[str], unit: str) -> str:
+    """``"a (2 runs), b (1 run)"``: each distinct key of `keys`, sorted, with its count."""
+    counts = Counter(keys)
+    return ", ".join(f"{key} ({n} {unit}{'s' * (n != 1)})" for key, n in sorted(counts.items()))
+
+
 def precision_header(planned: str, jobs: list[Job]) -> str:
     """The header's precision line: what the finished jobs ran in (`Job.ran_precision`), the
     planned precision while none has finished. One precision: its note; several: ``mixed:``
     with each and its job count. A precision that differs from the planned one says so."""
-    counts: dict[str, int] = {}
-    for job in jobs:
-        ran = job.ran_precision()
-        if ran is not None:
-            counts[ran] = counts.get(ran, 0) + 1
-    if not counts:
+    ran_in = [ran for ran in (job.ran_precision() for job in jobs) if ran is not None]
+    if not ran_in:
         return _precision_note(planned)
-    if len(counts) == 1:
-        ran = next(iter(counts))
+    if len(set(ran_in)) == 1:
+        ran = ran_in[0]
         text = _precision_note(ran) if ran in ("fp32", "tf32", "bf16") else ran
         return text if ran == planned else f"{text}; planned {planned}"
-    listed = ", ".join(f"{p} ({n} job{'s' * (n != 1)})" for p, n in sorted(counts.items()))
-    return f"mixed: {listed}; planned {planned}"
+    return f"mixed: {_counted(ran_in, 'job')}; planned {planned}"
+
+
+def _trained(jobs: list[Job]) -> list[Job]:
+    """The finished training jobs of `jobs` (a pending or interrupted run is in the status
+    column, not in the header)."""
+    return [job for job in jobs if job.trains and job.is_trained()]
 
 
 def training_revisions(jobs: list[Job]) -> str | None:
-    """The code revisions the table's training runs were trained at (``config.json`` runtime
-    ``git_revision``) of its finished training runs, with run counts (a pending or interrupted
-    run is in the status column, not here); None when no finished job trains."""
-    counts: dict[str, int] = {}
-    for job in jobs:
-        if not job.trains or not job.is_trained():
-            continue
-        config = read_config(job.run_dir) or {}
-        revision = (config.get("runtime") or {}).get("git_revision") or "not recorded"
-        counts[revision] = counts.get(revision, 0) + 1
-    if not counts:
-        return None
-    return ", ".join(f"{rev} ({n} run{'s' * (n != 1)})" for rev, n in sorted(counts.items()))
+    """The code revisions the table's finished training runs were trained at (``config.json``
+    runtime ``git_revision``), with run counts; None when no finished job trains."""
+    revisions = [((read_config(job.run_dir) or {}).get("runtime") or {}).get("git_revision")
+                 or "not recorded" for job in _trained(jobs)]
+    return _counted(revisions, "run") if revisions else None
 
 
 def training_hardware(jobs: list[Job]) -> str | None:
-    """The machines the table's training runs were trained on (``metrics.json`` ``hardware``,
-    several joined by `` + `` for a run that a resume moved), with run counts; ``not
-    recorded`` for runs trained before trajbench recorded it; None when no finished job
+    """The machines the table's finished training runs were trained on (``metrics.json``
+    ``hardware``, several joined by `` + `` for a run that a resume moved), with run counts;
+    ``not recorded`` for runs trained before trajbench recorded it; None when no finished job
     trains."""
-    counts: dict[str, int] = {}
-    for job in jobs:
-        path = job.run_dir / "metrics.json"
-        if not job.trains or not path.is_file():
-            continue
-        machines = json.loads(path.read_text()).get("hardware") or ["not recorded"]
-        key = " + ".join(machines)
-        counts[key] = counts.get(key, 0) + 1
-    if not counts:
-        return None
-    return ", ".join(f"{hw} ({n} run{'s' * (n != 1)})" for hw, n in sorted(counts.items()))
+    machines = [" + ".join(_recorded_hardware(job.run_dir / "metrics.json"))
+                for job in _trained(jobs)]
+    return _counted(machines, "run") if machines else None
+
+
+def _recorded_hardware(metrics_path: Path) -> list[str]:
+    """A training run's ``hardware`` list from its ``metrics.json``; ``["not recorded"]``
+    without one."""
+    if not metrics_path.is_file():
+        return ["not recorded"]
+    return json.loads(metrics_path.read_text()).get("hardware") or ["not recorded"]
 
 
 def _header(ctx: AggregateContext, setup: ReproduceSetup) -> dict[str, Any]:
