@@ -285,7 +285,7 @@ class SeedNoise:
 
 
 def _stds(value: float | None) -> str:
-    return "n/a (members agree)" if value is None else f"{value:+.1f}"
+    return "n/a (members agree)" if value is None else f"{value:+.2f}"
 
 
 def seed_noise_markdown(noise: Sequence[SeedNoise], seeds: Sequence[int],
