@@ -80,7 +80,7 @@ def test_two_stores_print_both_inputs_and_the_pair(store_report):
     assert "worse" in pair[2] and "not resolved" in pair[3]
     assert "95 %, bootstrap over the same 19 scenarios (10,000 resamples, seed 0" in text
     assert "Lower is better" in text
-    assert lines[-2].endswith("repeated experiments.") and lines[-1].startswith("wrote ")
+    assert lines[-2].endswith("bootstrap p-values).") and lines[-1].startswith("wrote ")
     assert store_report["out"][1] == store_report["out"][0]  # deterministic
 
 

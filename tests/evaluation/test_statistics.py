@@ -23,12 +23,15 @@ from trajbench.evaluation.statistics import (
     Interval,
     ScenarioValues,
     StatisticsError,
+    bootstrap_p_value,
     check_same_scenarios,
     compare_rows,
     expansion,
+    holm,
     row_interval,
     scenario_values,
     seed_summary,
+    survives_holm,
 )
 from trajbench.evaluation.store import PredictionStore, Provenance
 from trajbench.scene import TrackCategory
@@ -480,6 +483,54 @@ def test_intervals_verdicts_and_descriptions() -> None:
     assert interval(0.1234, 0.05, 0.19654).describe() == "+0.123 [+0.050, +0.197] worse"
     assert interval(np.inf, np.nan, np.nan).describe(2) == "+inf (not computable)"
     assert interval(-1.0, -2.0, -0.5).to_dict()["verdict"] == "better"
+
+
+def test_bootstrap_p_value_counts_both_sides_of_zero() -> None:
+    resampled = np.arange(-10.0, 90.0)  # 10 below 0, one at 0, 89 above, B = 100
+    assert bootstrap_p_value(resampled) == pytest.approx(2 * 12 / 101, rel=1e-15)
+    assert bootstrap_p_value(-resampled) == pytest.approx(2 * 12 / 101, rel=1e-15)
+    assert bootstrap_p_value(np.full(99, 3.0)) == pytest.approx(2 / 100, rel=1e-15)
+    assert bootstrap_p_value(np.zeros(50)) == 1.0  # capped
+    assert math.isnan(bootstrap_p_value(np.array([1.0, np.nan])))
+    assert math.isnan(bootstrap_p_value(np.array([])))
+
+
+def test_the_p_value_and_the_interval_are_the_same_test() -> None:
+    """A resolved 95 % interval has p < 0.05 (up to the +1 of each count) and an unresolved
+    one p >= 0.05; `compare_rows` and `to_dict` carry it."""
+    rng = np.random.default_rng(8)
+    s = 120
+    scene = rng.gamma(2.0, 1.0, s)
+    reference = {0: _sample(scene + rng.normal(0, 0.3, s))}
+    for gap, resolved in ((0.3, True), (0.0, False), (-0.25, True)):
+        row = {0: _sample(scene + gap + rng.normal(0, 0.3, s))}
+        result = compare_rows(row, reference, Bootstrap(s, resamples=2000, seed=4))
+        assert (result.verdict != "not resolved") is resolved
+        assert result.p_value is not None and result.to_dict()["p_value"] == result.p_value
+        assert (result.p_value < 0.05 + 2 / 2001) is resolved
+    assert row_interval(reference, Bootstrap(s, resamples=200, seed=4)).p_value is None
+
+
+def test_holm_adjusts_step_down_and_skips_nan() -> None:
+    # sorted 0.005, 0.01, 0.03, 0.04 -> x4, x3, x2, x1 = 0.02, 0.03, 0.06, 0.04 -> running max
+    adjusted = holm([0.01, 0.04, 0.03, 0.005])
+    np.testing.assert_allclose(adjusted, [0.03, 0.06, 0.06, 0.02], rtol=1e-15)
+    with_nan = holm([0.01, np.nan, 0.04])  # a family of 2
+    np.testing.assert_allclose(with_nan[[0, 2]], [0.02, 0.04], rtol=1e-15)
+    assert math.isnan(with_nan[1])
+    assert holm([0.6, 0.7]).tolist() == [1.0, 1.0]
+    assert holm([]).shape == (0,)
+
+    def interval(low: float, high: float, p: float | None) -> Interval:
+        return Interval((low + high) / 2, low, high, 0.95, "scenarios", (1, 1), 10, 100, 0,
+                        p_value=p)
+
+    family = [interval(0.1, 0.5, 0.001), interval(-0.5, -0.01, 0.02),
+              interval(-0.1, 0.2, 0.4), interval(0.2, 0.3, None)]
+    # adjusted: 0.001 x 3 = 0.003 (kept), 0.02 x 2 = 0.04 (kept), 0.4; no p-value: not kept
+    assert survives_holm(family) == [True, True, False, False]
+    assert survives_holm(family[:2] + [interval(-0.1, 0.2, 0.021)] * 2) == [True, False,
+                                                                              False, False]
 
 
 def test_compare_rows_is_deterministic_for_a_seed() -> None:

@@ -29,7 +29,13 @@ from collections.abc import Callable, Iterator
 import numpy as np
 import pytest
 
-from trajbench.evaluation.statistics import Bootstrap, Interval, ScenarioValues, compare_rows
+from trajbench.evaluation.statistics import (
+    Bootstrap,
+    Interval,
+    ScenarioValues,
+    compare_rows,
+    survives_holm,
+)
 
 SCENES = 200
 RESAMPLES = 1000
@@ -148,6 +154,28 @@ def test_no_true_difference_is_not_resolved() -> None:
     assert rate >= 0.93, (
         f"no true difference: 'not resolved' in {rate:.2%} of {len(verdicts)} experiments "
         f"(want >= 93 %; better {verdicts.count('better')}, worse {verdicts.count('worse')})")
+    _check_null_p_values(intervals)
+
+
+def _check_null_p_values(intervals: list[Interval]) -> None:
+    """With no true difference the p-values are close to uniform, agree with the verdicts,
+    and Holm's correction keeps the family-wise error of families of 4 comparisons at 5 %
+    where the uncorrected verdicts resolve at least one in about 1 - 0.95^4 = 18.5 %."""
+    p = np.array([x.p_value for x in intervals], dtype=np.float64)
+    resolved = np.array([x.verdict != "not resolved" for x in intervals])
+    for cut in (0.05, 0.2, 0.5):
+        share = float(np.mean(p < cut))
+        assert abs(share - cut) <= 0.03, f"P(p < {cut}) = {share:.3f} under no difference"
+    # p < 0.05 and a resolved interval are one test, up to the resamples' granularity
+    mismatch = float(np.mean(resolved != (p < 0.05)))
+    assert mismatch <= 0.005, f"p < 0.05 and the verdict disagree in {mismatch:.2%}"
+    families = [intervals[i:i + 4] for i in range(0, len(intervals), 4)]
+    corrected = np.mean([any(survives_holm(f)) for f in families])
+    uncorrected = np.mean([any(x.verdict != "not resolved" for x in f) for f in families])
+    assert corrected <= 0.05 + 0.02, (
+        f"Holm: at least one of 4 null comparisons resolved in {corrected:.2%} of "
+        f"{len(families)} families (want <= 5 % + 2 %)")
+    assert uncorrected >= 0.12, f"uncorrected family-wise error {uncorrected:.2%}"
 
 
 # --- pairing over scenarios --------------------------------------------------------------------

@@ -12,6 +12,7 @@ import pytest
 from trajbench.evaluation.statistics import (
     Bootstrap,
     compare_rows,
+    holm,
     row_interval,
     scenario_values,
 )
@@ -89,6 +90,31 @@ def test_the_difference_is_the_difference_of_the_official_metrics(evals):
     # the gap in minADE is resolved (worse), the miss rates are the same
     assert diffs["min_ade_k6"].verdict == "worse"
     assert diffs["miss_k6"].verdict == "not resolved"
+
+
+def test_holm_covers_every_pair_and_metric_of_the_report(evals):
+    report = build_report([str(evals["cv"]), str(evals["fast"])])
+    (_, _, diffs), = report.pairs
+    p = [diffs[m].p_value for m in HEADLINE]
+    adjusted = holm(p)
+    data = report.to_dict()
+    assert data["holm"]["tests"] == len(HEADLINE) and data["holm"]["family_level"] == 0.95
+    for m, a in zip(HEADLINE, adjusted, strict=True):
+        entry = data["pairs"][0]["metrics"][m]
+        assert entry["p_value"] == diffs[m].p_value
+        assert entry["holm_p_value"] == pytest.approx(a, rel=1e-15)
+        assert entry["stays_resolved_after_holm"] is (
+            diffs[m].verdict in ("better", "worse") and bool(a < 0.05))
+    text = report.text()
+    assert "after Holm (4 tests)" in text
+    assert "after Holm: whether a resolved verdict stays resolved" in " ".join(text.split())
+    minade = next(line for line in text.splitlines()
+                  if line.startswith("| fast vs cv") and "| min_ade_k6" in line)
+    stays = data["pairs"][0]["metrics"]["min_ade_k6"]["stays_resolved_after_holm"]
+    assert f"| {'worse' if stays else 'not resolved'} " in minade.split("worse", 1)[1]
+    one = build_report([str(evals["cv"]), str(evals["fast"])], metrics=["min_fde_k6"])
+    header = next(line for line in one.text().splitlines() if line.startswith("| pair"))
+    assert "after Holm" not in header  # one test: the correction changes nothing
 
 
 def test_the_shared_bootstrap_gives_the_numbers_of_a_fresh_one(evals):

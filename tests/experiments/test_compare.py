@@ -50,6 +50,10 @@ def test_compare_end_to_end(tmp_path, capsys):
     assert "Against constant_velocity (row - constant_velocity; 95 % intervals" in printed
     assert f"minFDE6 {delta['estimate']:+.3f} [{delta['low']:+.3f}, {delta['high']:+.3f}] " \
            f"{delta['verdict']}" in printed
+    many = data["statistics"]["many_comparisons"]
+    assert many["family"] == len(rows["dgfnet_scene_base"]["vs_reference"]) > 1
+    assert (f"Many comparisons (Holm's correction over the table's {many['family']} "
+            f"verdicts, family-wise 5 %") in printed
     assert set(rows) == {"dgfnet_scene_base", "constant_velocity"}
     assert rows["dgfnet_scene_base"]["mean"]["parameters"] == 1_894_435
     assert rows["constant_velocity"]["mean"]["parameters"] == 0

@@ -8,9 +8,15 @@ import json
 import numpy as np
 import pytest
 
-from trajbench.evaluation.statistics import Bootstrap, ScenarioValues, compare_rows, row_interval
+from trajbench.evaluation.statistics import (
+    Bootstrap,
+    Interval,
+    ScenarioValues,
+    compare_rows,
+    row_interval,
+)
 from trajbench.experiments.tables import RowResult, TableResult, to_markdown, write_table
-from trajbench.experiments.verdicts import add_statistics, pooled_seed_std
+from trajbench.experiments.verdicts import add_statistics, holm_line, pooled_seed_std
 
 SCENES = np.array([f"s{i:03d}" for i in range(120)])
 
@@ -157,6 +163,46 @@ def test_json_keeps_intervals_resamples_and_seed(tmp_path):
     assert summary["n"] == 3 and summary["std"] == pytest.approx(values.std(ddof=1))
     half = 4.302652729911275 * values.std(ddof=1) / np.sqrt(3)  # t(0.975, 2 df)
     assert summary["low"] == pytest.approx(values.mean() - half)
+
+
+def test_holm_line_and_json_cover_every_verdict_of_the_table(tmp_path):
+    """Three verdicts (floor, Worse, Close against DGFNet): the two resolved ones have small
+    enough p-values to stay resolved after Holm's correction over the 3."""
+    table = _table()
+    add_statistics(table, "DGFNet", resamples=2000, seed=3)
+    text = to_markdown(table)
+    assert ("**Many comparisons** (Holm's correction over the table's 3 verdicts, "
+            "family-wise 5 %; at 5 % each, about 0.2 of 3 verdicts would be resolved by "
+            "chance") in text
+    assert ("2 of the 2 resolved verdicts stay resolved (Constant velocity (floor) minFDE6, "
+            "Worse minFDE6).") in text
+    _, js = write_table(table, tmp_path, "t")
+    many = json.loads(js.read_text())["statistics"]["many_comparisons"]
+    assert many["family"] == 3 and many["family_level"] == 0.95
+    p = [table.rows[i].vs_reference["min_fde_k6"].p_value for i in (0, 1, 2)]
+    assert all(x is not None for x in p) and max(p[:2]) < 0.05 / 2 and p[2] > 0.5
+    assert many["verdicts"]["Worse"]["min_fde_k6"] == {
+        "verdict": "worse", "p_value": p[1], "holm_p_value": pytest.approx(2 * p[1]),
+        "stays_resolved": True}
+    close = many["verdicts"]["Close"]["min_fde_k6"]
+    assert close["verdict"] == "not resolved" and not close["stays_resolved"]
+
+
+def test_holm_line_names_verdicts_resolved_only_without_the_correction():
+    def interval(low: float, high: float, p: float) -> Interval:
+        return Interval((low + high) / 2, low, high, 0.95, "seeds and scenarios", (3, 3), 256,
+                        10_000, 0, p_value=p)
+
+    family = [(RowResult("A", "dgfnet_sff"), "min_fde_k6", interval(0.1, 0.4, 0.001)),
+              (RowResult("B", "dgfnet_dm_sff"), "min_fde_k6", interval(0.01, 0.3, 0.03)),
+              (RowResult("C", "dgfnet_ffi_sff"), "min_ade_k6", interval(-0.2, 0.1, 0.5))]
+    # adjusted: 0.001 x 3 = 0.003 stays; 0.03 x 2 = 0.06 does not
+    assert holm_line(family, 0.95).endswith(
+        "1 of the 2 resolved verdicts stay resolved (A minFDE6); resolved on their own but "
+        "not after the correction: B minFDE6.")
+    none = [(RowResult("C", "dgfnet"), "min_fde_k6", interval(-0.2, 0.1, 0.5))]
+    assert holm_line(none, 0.95).endswith("no verdict is resolved, so the correction "
+                                           "changes nothing.")
 
 
 def test_paper_scale_rows_say_whether_the_published_number_is_inside_their_spread():

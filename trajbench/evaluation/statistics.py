@@ -61,6 +61,16 @@ such an interval would resolve in 80 % of repeated experiments at the same seeds
 spread). For an unresolved gap with a seed level, `Interval.seeds_to_resolve` estimates the
 seeds per row at which the interval's half-width falls below the measured gap, if the spread and
 the gap stay as measured (an estimate; None when scenario noise alone is wider than the gap).
+
+**Many comparisons.** Each verdict is a test at 5 %: a table of 24 row-metric comparisons in
+which no row differs from the reference resolves about one by chance. `Interval.p_value` is
+the two-sided bootstrap p-value of "no difference" from the same resamples as the interval
+(twice the smaller share of resamples on either side of 0, ``(k + 1) / (B + 1)`` so that it is
+never 0): the smallest ``1 - level`` at which the interval reaches 0, so ``p < 0.05`` and a
+resolved 95 % interval are the same test, up to the resamples' granularity. `holm` adjusts a
+family of such p-values (Holm's step-down method: valid under any dependence, such as the
+shared reference row and the shared resamples of one table), and `survives_holm` says which
+resolved verdicts stay resolved at a family-wise `1 - level`.
 """
 
 from __future__ import annotations
@@ -403,6 +413,9 @@ class Interval:
     resolve_note: str | None = None
     #: False for the interval of one row's value (no verdict: nothing to compare with)
     comparison: bool = True
+    #: two-sided bootstrap p-value of "no difference" (module docstring; None: a row's own
+    #: interval; NaN: not computable)
+    p_value: float | None = None
 
     @property
     def finite(self) -> bool:
@@ -434,7 +447,7 @@ class Interval:
                 "resamples": self.resamples, "rng_seed": self.rng_seed,
                 "method": METHOD,
                 "mdd": self.mdd, "mdd_power": POWER, "seeds_to_resolve": self.seeds_to_resolve,
-                "resolve_note": self.resolve_note}
+                "resolve_note": self.resolve_note, "p_value": self.p_value}
 
     def describe(self, digits: int = 3) -> str:
         """``+0.123 [+0.050, +0.196] worse`` (a row's own interval: ``2.117 [1.950, 2.284]``)."""
@@ -578,11 +591,49 @@ def compare_rows(row: Mapping[int, ScenarioValues], reference: Mapping[int, Scen
     sources = _sources(seed_level, len(seeds_a), len(seeds_b), borrowed)
     interval = Interval(estimate, lo, hi, boot.level, sources, (len(seeds_a), len(seeds_b)),
                         len(ids), boot.resamples, boot.seed, paired if seed_level else False,
-                        mdd, resolve_note="one scene: no interval" if len(ids) < 2 else None)
+                        mdd, resolve_note="one scene: no interval" if len(ids) < 2 else None,
+                        p_value=bootstrap_p_value(resampled))
     if interval.verdict != "not resolved":
         return interval
     needed, note = _seeds_to_resolve(estimate, scenario_part, seed_sd, boot.level)
     return Interval(**{**interval.__dict__, "seeds_to_resolve": needed, "resolve_note": note})
+
+
+def bootstrap_p_value(resampled: np.ndarray) -> float:
+    """Two-sided p-value of "no difference" from the resampled differences ``[B]``: ``2
+    min((#{<= 0} + 1) / (B + 1), (#{>= 0} + 1) / (B + 1))``, at most 1; NaN when a resample
+    is not finite (module docstring)."""
+    values = np.asarray(resampled, dtype=np.float64)
+    if values.size == 0 or not np.all(np.isfinite(values)):
+        return float("nan")
+    b = values.size
+    below = (np.count_nonzero(values <= 0) + 1) / (b + 1)
+    above = (np.count_nonzero(values >= 0) + 1) / (b + 1)
+    return float(min(1.0, 2 * min(below, above)))
+
+
+def holm(p_values: Sequence[float]) -> np.ndarray:
+    """Holm's step-down adjusted p-values ``[m]`` of `p_values` ``[m]`` (same order): sorted
+    ascending, ``p_(i) (m' - i + 1)`` with its running maximum, at most 1, where ``m'`` counts
+    the finite p-values (a NaN stays NaN and does not enlarge the family)."""
+    p = np.asarray(p_values, dtype=np.float64)
+    out = np.full(p.shape, np.nan)
+    finite = np.flatnonzero(np.isfinite(p))
+    if finite.size == 0:
+        return out
+    order = finite[np.argsort(p[finite], kind="stable")]
+    m = order.size
+    scaled = p[order] * (m - np.arange(m))
+    out[order] = np.minimum(1.0, np.maximum.accumulate(scaled))
+    return out
+
+
+def survives_holm(intervals: Sequence[Interval], level: float = LEVEL) -> list[bool]:
+    """Per interval of one family of comparisons: resolved (better / worse) and its Holm
+    adjusted p-value below ``1 - level`` (module docstring)."""
+    adjusted = holm([np.nan if i.p_value is None else i.p_value for i in intervals])
+    return [i.verdict in ("better", "worse") and bool(a < 1 - level)
+            for i, a in zip(intervals, adjusted, strict=True)]
 
 
 def _sources(seed_level: bool, n_row: int, n_reference: int, borrowed: bool) -> str:

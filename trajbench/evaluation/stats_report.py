@@ -49,9 +49,11 @@ from trajbench.evaluation.statistics import (
     StatisticsError,
     check_same_scenarios,
     compare_rows,
+    holm,
     published_check,
     row_interval,
     scenario_values,
+    survives_holm,
 )
 
 STATS_FORMAT = "trajbench-stats/1"
@@ -407,7 +409,10 @@ class StatsReport:
                 f"'worse' when the whole interval of the difference is below / above 0, 'not "
                 f"resolved' when it holds 0 (the data cannot tell the two apart). mdd: the "
                 f"smallest true difference that such an interval resolves in "
-                f"{100 * POWER:g} % of repeated experiments.")
+                f"{100 * POWER:g} % of repeated experiments. after Holm: whether a resolved "
+                f"verdict stays resolved when the family-wise error over all the differences "
+                f"listed is held at {100 * (1 - self.level):g} % (Holm's step-down correction "
+                f"of their bootstrap p-values).")
 
     def text(self) -> str:
         """The printed report: inputs, pairs, published checks, legend."""
@@ -429,21 +434,37 @@ class StatsReport:
                  for note in run.notes]
         lines += notes
         pair_rows = []
-        for later, earlier, by_metric in self.pairs:
+        holm_p, kept = self.holm()
+        for k, (later, earlier, by_metric) in enumerate(self.pairs):
             for m in self.metrics:
                 iv = by_metric[m]
+                after = ("" if iv.verdict not in ("better", "worse")
+                         else iv.verdict if kept[k, m] else "not resolved")
                 pair_rows.append([f"{later} vs {earlier}", m, iv.describe(DIGITS),
-                                  _number(iv.mdd), _resolve_text(iv)])
+                                  _number(iv.mdd), after, _resolve_text(iv)])
         headers = ["pair (later - earlier)", "metric", "difference [interval] verdict", "mdd",
-                   "note"]
+                   f"after Holm ({len(pair_rows)} tests)", "note"]
         if not any(r[-1] for r in pair_rows):  # no unresolved gap with a seed level
             headers, pair_rows = headers[:-1], [r[:-1] for r in pair_rows]
+        if len(pair_rows) < 2:  # one test: the correction changes nothing
+            headers, pair_rows = headers[:4] + headers[5:], [r[:4] + r[5:] for r in pair_rows]
         lines += ["", tabulate(pair_rows, headers=headers, tablefmt="github",
                                disable_numparse=True)]
         if self.published_key is not None:
             lines += ["", *self.published_lines()]
         lines += ["", textwrap.fill(self.legend(), LEGEND_WIDTH, break_on_hyphens=False)]
         return "\n".join(lines)
+
+    def holm(self) -> tuple[dict[tuple[int, str], float], dict[tuple[int, str], bool]]:
+        """Per ``(pair index, metric)``: the Holm adjusted p-value over every pair and metric
+        of the report, and whether a resolved verdict stays resolved at the family-wise
+        ``1 - level`` (`trajbench.evaluation.statistics.holm`)."""
+        keys = [(k, m) for k in range(len(self.pairs)) for m in self.metrics]
+        family = [self.pairs[k][2][m] for k, m in keys]
+        adjusted = holm([math.nan if i.p_value is None else i.p_value for i in family])
+        keep = survives_holm(family, self.level)
+        return ({key: float(a) for key, a in zip(keys, adjusted, strict=True)},
+                dict(zip(keys, keep, strict=True)))
 
     def published_lines(self) -> list[str]:
         entry = self.published_entry or {}
@@ -471,14 +492,20 @@ class StatsReport:
                                 "per_seed": {str(s): v for s, v in
                                              self.values[item.label][m].items()}}
                             for m in self.metrics}})
+        holm_p, kept = self.holm()
         return {
             "format": STATS_FORMAT, "dataset": self.dataset, "split": self.split,
             "protocol": self.protocol, "metrics": self.metrics, "scenarios": self.scenarios,
             "resamples": self.resamples, "seed": self.seed, "level": self.level,
             "inputs": inputs,
             "pairs": [{"row": later, "reference": earlier, "difference": "row - reference",
-                       "metrics": {m: iv.to_dict() for m, iv in by_metric.items()}}
-                      for later, earlier, by_metric in self.pairs],
+                       "metrics": {m: {**iv.to_dict(),
+                                       "holm_p_value": _finite_or_none(holm_p[k, m]),
+                                       "stays_resolved_after_holm": kept[k, m]}
+                                   for m, iv in by_metric.items()}}
+                      for k, (later, earlier, by_metric) in enumerate(self.pairs)],
+            "holm": {"method": "Holm step-down over every pair and metric of the report",
+                     "tests": len(holm_p), "family_level": self.level},
             "published": None if self.published_key is None else {
                 "key": self.published_key, "entry": self.published_entry,
                 "checks": [c.to_dict() for c in self.published]},
@@ -491,6 +518,10 @@ def _seed_text(item: StatsInput) -> str:
     if item.seed_source == "recorded":
         return f"{n}: {','.join(str(s) for s in item.seeds)}"
     return str(n) if n == 1 else f"{n} (not recorded)"
+
+
+def _finite_or_none(value: float) -> float | None:
+    return value if math.isfinite(value) else None
 
 
 def _number(value: float | None) -> str:

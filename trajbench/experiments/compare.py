@@ -23,12 +23,14 @@ import numpy as np
 from tabulate import tabulate
 
 from trajbench.evaluation.results import EvalMetrics
+from trajbench.evaluation.statistics import LEVEL
 from trajbench.experiments.jobs import Job
 from trajbench.experiments.kinds import AggregateContext
 from trajbench.experiments.launchers import Launcher
 from trajbench.experiments.reproduce import ReproduceSetup, reproduce
 from trajbench.experiments.specs import Row, TableSpec
 from trajbench.experiments.tables import TableResult
+from trajbench.experiments.verdicts import comparison_family, holm_line
 
 #: rows every comparison gets unless ``--no-defaults``
 DEFAULT_PREDICTORS = ("constant_velocity", "lanegcn", "dgfnet")
@@ -183,6 +185,10 @@ def verdict_summary(result: TableResult) -> str:
         cells = [f"{metric_label(m)} {row.vs_reference[m].describe()}"
                  for m in SUMMARY_METRICS if m in row.vs_reference]
         lines.append(f"  {row.label}: " + ("; ".join(cells) if cells else "no finished runs"))
+    family = comparison_family(result)
+    if len(family) > 1:
+        level = float(result.extra.get("statistics", {}).get("level", LEVEL))
+        lines.append(holm_line(family, level).replace("**", ""))
     return "\n".join(lines)
 
 

@@ -4,7 +4,8 @@
 value and, unless it is the table's reference row (declared in the table spec), its difference
 from the reference with a 95 % interval and a verdict (better / worse / not resolved); then it
 writes the lines under the table: how the intervals are made, the seed spread, the minimum
-detectable difference, and for unresolved gaps the seeds that would resolve them. One
+detectable difference, which resolved verdicts survive Holm's correction over all the table's
+verdicts, and for unresolved gaps the seeds that would resolve them. One
 `Bootstrap` per scene count (the same seed) serves every row and metric, so each resample is
 one draw of the val set for the whole table. Rows marked ``conditional`` (an ensemble of the
 reference's seeds, one of its members) are compared on the scenarios only.
@@ -23,11 +24,14 @@ from trajbench.evaluation.statistics import (
     POWER,
     RESAMPLES,
     Bootstrap,
+    Interval,
     ScenarioValues,
     StatisticsError,
     compare_rows,
+    holm,
     published_check,
     row_interval,
+    survives_holm,
 )
 from trajbench.experiments.tables import RowResult, TableResult, metric_label
 
@@ -162,6 +166,9 @@ def statistics_lines(result: TableResult, resamples: int, seed: int, level: floa
     headline = [m for m in HEADLINE if m in metrics] or metrics[:2]
     for m in headline:
         lines.append(_verdict_line(result, m))
+    family = comparison_family(result)
+    if family:
+        lines.append(holm_line(family, level))
     unresolved = [_resolve_text(r, m) for m in metrics for r in result.rows
                   if (i := r.vs_reference.get(m)) is not None and i.verdict == "not resolved"
                   and i.seeds_to_resolve is not None]
@@ -188,6 +195,49 @@ def _verdict_line(result: TableResult, metric: str) -> str:
     resolved = len(by.get("better", [])) + len(by.get("worse", []))
     return (f"**{metric_label(metric)} against {result.reference}: {resolved} of {total} rows "
             f"resolved** ({'; '.join(parts)}).")
+
+
+def comparison_family(result: TableResult) -> list[tuple[RowResult, str, Interval]]:
+    """Every verdict the table prints, ``(row, metric, interval)`` in table order: the family
+    that Holm's correction covers."""
+    return [(row, m, interval) for row in result.rows for m in _metrics(result)
+            if (interval := row.vs_reference.get(m)) is not None]
+
+
+def holm_line(family: list[tuple[RowResult, str, Interval]], level: float) -> str:
+    """The line on many comparisons (`trajbench.evaluation.statistics.survives_holm`)."""
+    keep = survives_holm([i for _, _, i in family], level)
+    resolved = [(f"{row.label} {metric_label(m)}", k) for (row, m, i), k
+                in zip(family, keep, strict=True) if i.verdict in ("better", "worse")]
+    alpha = 1 - level
+    head = (f"**Many comparisons** (Holm's correction over the table's {len(family)} "
+            f"verdicts, family-wise {100 * alpha:g} %; at {100 * alpha:g} % each, about "
+            f"{len(family) * alpha:.1f} of {len(family)} verdicts would be resolved by chance "
+            f"if no row differed from the reference): ")
+    if not resolved:
+        return head + "no verdict is resolved, so the correction changes nothing."
+    kept = [name for name, k in resolved if k]
+    lost = [name for name, k in resolved if not k]
+    text = head + f"{len(kept)} of the {len(resolved)} resolved verdicts stay resolved"
+    text += f" ({', '.join(kept)})" if kept else ""
+    if lost:
+        text += f"; resolved on their own but not after the correction: {', '.join(lost)}"
+    return text + "."
+
+
+def _holm_summary(result: TableResult, level: float) -> dict[str, Any]:
+    """The JSON's record of `holm_line`: the family's size and each verdict's adjusted
+    p-value and whether it stays resolved."""
+    family = comparison_family(result)
+    adjusted = holm([np.nan if i.p_value is None else i.p_value for _, _, i in family])
+    keep = survives_holm([i for _, _, i in family], level)
+    per_row: dict[str, dict[str, dict[str, Any]]] = {}
+    for (row, m, interval), p, k in zip(family, adjusted, keep, strict=True):
+        per_row.setdefault(row.label, {})[m] = {
+            "verdict": interval.verdict, "p_value": interval.p_value,
+            "holm_p_value": float(p) if math.isfinite(p) else None, "stays_resolved": k}
+    return {"method": "Holm step-down over every verdict of the table", "family": len(family),
+            "family_level": level, "verdicts": per_row}
 
 
 def _resolve_text(row: RowResult, metric: str) -> str:
@@ -222,6 +272,7 @@ def summary(result: TableResult, resamples: int, seed: int, level: float) -> dic
         "reference": result.reference, "resamples": resamples, "rng_seed": seed,
         "level": level, "power": POWER,
         "method": METHOD,
+        "many_comparisons": _holm_summary(result, level),
         "pooled_seed_std": spread,
         "mdd": {m: {"median": float(np.median(v)), "min": min(v), "max": max(v)}
                 for m, v in mdd.items()},
