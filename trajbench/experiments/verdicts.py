@@ -169,7 +169,7 @@ def statistics_lines(result: TableResult, resamples: int, seed: int, level: floa
     family = comparison_family(result)
     if family:
         lines.append(holm_line(family, level))
-    unresolved = [_resolve_text(r, m) for m in metrics for r in result.rows
+    unresolved = [_seeds_needed_text(r, m) for m in metrics for r in result.rows
                   if (i := r.vs_reference.get(m)) is not None and i.verdict == "not resolved"
                   and i.seeds_to_resolve is not None]
     if unresolved:
@@ -240,7 +240,7 @@ def _holm_summary(result: TableResult, level: float) -> dict[str, Any]:
             "family_level": level, "verdicts": per_row}
 
 
-def _resolve_text(row: RowResult, metric: str) -> str:
+def _seeds_needed_text(row: RowResult, metric: str) -> str:
     interval = row.vs_reference[metric]
     return (f"{row.label} on {metric_label(metric)} ({interval.estimate:+.3f}): about "
             f"{interval.seeds_to_resolve} seeds per row")
