@@ -196,6 +196,41 @@ def test_scenario_values_reproduce_av2_means_over_scored_tracks(av2_cv, av2_gt) 
     assert not _close(focal, scores["metrics"]["min_fde_k6"], 1e-3)
 
 
+@pytest.mark.parametrize("protocol", ["av1", "av2"])
+def test_scenario_values_reproduce_means_over_scored_tracks_with_missing_tracks(
+        av2_cv, av2_gt, protocol) -> None:
+    """``--allow-missing`` with some non-focal scored tracks left out of the store: the track
+    sums hold the tracks that were scored, and reproduce the overall means (av1's metrics
+    over scored tracks too); a scenario whose focal track has no prediction has no
+    per-scenario entry, so its tracks' values cannot be resampled: refused, saying why."""
+    full = score_store(av2_cv, av2_gt, protocol, agents="scored")
+    assert _check_reproduces(full)["min_fde_k6"].counts.sum() == 62
+    scored = set(zip(av2_gt.scenario_ids[av2_gt.categories != TrackCategory.FOCAL].tolist(),
+                     av2_gt.track_ids[av2_gt.categories != TrackCategory.FOCAL].tolist(),
+                     strict=True))
+    pairs = list(zip(av2_cv.scenario_ids.tolist(), av2_cv.track_ids.tolist(), strict=True))
+    dropped = {p for p in pairs if p in scored}
+    dropped = set(sorted(dropped)[::3])  # every third non-focal scored track
+    keep = np.array([p not in dropped for p in pairs])
+    scores = score_store(av2_cv.take(np.flatnonzero(keep)), av2_gt, protocol,
+                         agents="scored", allow_missing=True)
+    assert scores["num_tracks"] == 62 - len(dropped) and len(dropped) > 5
+    samples = _check_reproduces(scores)
+    assert samples["min_fde_k6"].counts.sum() == 62 - len(dropped)
+    focal = av2_gt.categories == TrackCategory.FOCAL
+    busy = next(s for s in av2_gt.scenario_ids[focal]
+                if np.count_nonzero(av2_gt.scenario_ids == s) > 1)  # other scored tracks too
+    first = (str(busy), str(av2_gt.track_ids[focal & (av2_gt.scenario_ids == busy)][0]))
+    no_focal = np.array([p != first for p in pairs])
+    partial = score_store(av2_cv.take(np.flatnonzero(no_focal)), av2_gt, protocol,
+                          agents="scored", allow_missing=True)
+    assert partial["missing"]["scenarios_without_focal"] == 1
+    with pytest.raises(StatisticsError, match="partial: 1 scored scenario.s. have no "
+                                              "prediction for their focal track"):
+        scenario_values(partial, "min_fde_k6", source="partial")
+    assert "scenarios_without_focal" not in scores["missing"]
+
+
 def test_scenario_values_reproduce_av2_means_over_all_tracks(av2_cv, av2_all_gt) -> None:
     """Every agent: tracks without a future step leave NaN values out (``track_n_``)."""
     scores = score_store(av2_cv, av2_all_gt, "av2", agents="all", allow_missing=True)

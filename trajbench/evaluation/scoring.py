@@ -271,7 +271,8 @@ def score_store(
         whose value is +inf because of non-finite predictions}), "non_finite_predictions"
         ({"tracks": scored tracks with a non-finite coordinate in some mode, "first": [[scenario,
         track], ...]}), "missing" ({"scenarios", "tracks", "scenarios_dropped",
-        "not_in_ground_truth"}), "per_scenario" ({"scenario_ids": [...], metric: [...]} of the
+        "not_in_ground_truth", and "scenarios_without_focal" where scored scenes' focal tracks
+        had no prediction}), "per_scenario" ({"scenario_ids": [...], metric: [...]} of the
         focal track, or of the worlds for av2_multi, plus ``cv_fde``), "renormalized" (bool),
         "provenance",
         "accumulator" (state_dict)}``. Float values may be NaN / inf in memory; write them with
@@ -323,10 +324,15 @@ def _score_single(store, gt, protocol, ks, groups, agents, allow_missing, miss_t
     per_scenario: dict[str, list] = {"scenario_ids": gt.scenario_ids[rows[focal]].tolist()}
     per_scenario.update({name: _floats(v.numpy()[focal]) for name, v in metrics.items()})
     per_scenario["cv_fde"] = _floats(cv[focal])
-    if protocol != "av1" and agents != "focal":  # means over every scored track
+    if agents != "focal":  # means over every scored track (av1's metrics too)
         per_scenario.update(_track_sums(gt.scenario_ids[rows], gt.scenario_ids[rows[focal]],
                                         metrics))
     missing = _missing_report(store, gt, all_rows, all_idx, dropped)
+    # scored scenes whose focal track had no prediction (--allow-missing) have no per-scenario
+    # entry: `trajbench.evaluation.statistics.scenario_values` refuses them, saying so
+    headless = len(np.unique(gt.scenario_ids[rows])) - len(per_scenario["scenario_ids"])
+    if headless:
+        missing["scenarios_without_focal"] = int(headless)
     conventions = {"tracks": agents, "renormalize": protocol == "av1",
                    "probabilities": _prob_convention(protocol, renormalize),
                    "miss_threshold": miss_threshold, "best_mode": "min FDE among the top-k",
@@ -531,6 +537,9 @@ def merge_scores(parts: Sequence[Mapping[str, Any]],
             [s for part in parts for s in part["missing"]["not_in_ground_truth"]]
             + [str(s) for s in extra_scenarios]),
     }
+    headless = sum(int(part["missing"].get("scenarios_without_focal", 0)) for part in parts)
+    if headless:
+        missing["scenarios_without_focal"] = headless
     merged = {
         **{k: v for k, v in first.items() if k not in ("accumulator", "pooled_counts")},
         "num_scenarios": sum(int(part["num_scenarios"]) for part in parts),

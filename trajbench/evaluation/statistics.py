@@ -168,6 +168,12 @@ def scenario_values(scores: Mapping[str, Any], metric: str,
     if ids is None:
         raise StatisticsError(f"{source}: no per-scenario values to resample")
     ids_arr = np.asarray(ids).astype(str)
+    headless = int((scores.get("missing") or {}).get("scenarios_without_focal") or 0)
+    if headless:
+        raise StatisticsError(
+            f"{source}: {headless} scored scenario(s) have no prediction for their focal track "
+            f"(scored with --allow-missing): per-scenario values are kept by focal track, so "
+            f"those scenes' other tracks cannot be resampled; predict the focal tracks")
     if metric.startswith("actor_mr_pooled_k"):
         rate = per.get("actor_mr_" + metric[len("actor_mr_pooled_"):])
         actors = per.get("num_scored")
