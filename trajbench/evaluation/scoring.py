@@ -330,7 +330,8 @@ def _score_single(store, gt, protocol, ks, groups, agents, allow_missing, miss_t
     missing = _missing_report(store, gt, all_rows, all_idx, dropped)
     # scored scenes whose focal track had no prediction (--allow-missing) have no per-scenario
     # entry: `trajbench.evaluation.statistics.scenario_values` refuses them, saying so
-    headless = len(np.unique(gt.scenario_ids[rows])) - len(per_scenario["scenario_ids"])
+    num_scenarios = len(np.unique(gt.scenario_ids[rows]))
+    headless = num_scenarios - len(per_scenario["scenario_ids"])
     if headless:
         missing["scenarios_without_focal"] = int(headless)
     conventions = {"tracks": agents, "renormalize": protocol == "av1",
@@ -339,7 +340,7 @@ def _score_single(store, gt, protocol, ks, groups, agents, allow_missing, miss_t
                    "non_finite": "a non-finite ADE / FDE of a mode counts as +inf: it never "
                                  "wins, and a track without a finite kept mode has +inf errors "
                                  "(and a miss)"}
-    return _result(protocol, ks, acc, len(np.unique(gt.scenario_ids[rows])), len(rows),
+    return _result(protocol, ks, acc, num_scenarios, len(rows),
                    conventions, missing, per_scenario, _non_finite(store, idx, metrics))
 
 

@@ -69,7 +69,7 @@ the two-sided bootstrap p-value of "no difference" from the same resamples as th
 never 0): the smallest ``1 - level`` at which the interval reaches 0, so ``p < 0.05`` and a
 resolved 95 % interval are the same test, up to the resamples' granularity. `holm` adjusts a
 family of such p-values (Holm's step-down method: valid under any dependence, such as the
-shared reference row and the shared resamples of one table), and `survives_holm` says which
+shared reference row and the shared resamples of one table), and `holm_verdicts` says which
 resolved verdicts stay resolved at a family-wise `1 - level`.
 """
 
@@ -634,12 +634,21 @@ def holm(p_values: Sequence[float]) -> np.ndarray:
     return out
 
 
-def survives_holm(intervals: Sequence[Interval], level: float = LEVEL) -> list[bool]:
-    """Per interval of one family of comparisons: resolved (better / worse) and its Holm
-    adjusted p-value below ``1 - level`` (module docstring)."""
+def holm_verdicts(intervals: Sequence[Interval],
+                  level: float = LEVEL) -> tuple[np.ndarray, list[bool]]:
+    """``(adjusted p-values [m], stays resolved [m])`` of one family of comparisons: Holm's
+    adjustment of their p-values (NaN where an interval has none), and per interval whether it
+    is resolved (better / worse) with its adjusted p-value below ``1 - level`` (module
+    docstring)."""
     adjusted = holm([np.nan if i.p_value is None else i.p_value for i in intervals])
-    return [i.verdict in ("better", "worse") and bool(a < 1 - level)
-            for i, a in zip(intervals, adjusted, strict=True)]
+    return adjusted, [i.verdict in ("better", "worse") and bool(a < 1 - level)
+                      for i, a in zip(intervals, adjusted, strict=True)]
+
+
+def survives_holm(intervals: Sequence[Interval], level: float = LEVEL) -> list[bool]:
+    """Per interval of one family of comparisons: whether it stays resolved after Holm's
+    correction (`holm_verdicts`)."""
+    return holm_verdicts(intervals, level)[1]
 
 
 def _sources(seed_level: bool, n_row: int, n_reference: int, borrowed: bool) -> str:

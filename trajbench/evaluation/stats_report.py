@@ -49,11 +49,10 @@ from trajbench.evaluation.statistics import (
     StatisticsError,
     check_same_scenarios,
     compare_rows,
-    holm,
+    holm_verdicts,
     published_check,
     row_interval,
     scenario_values,
-    survives_holm,
 )
 
 STATS_FORMAT = "trajbench-stats/1"
@@ -458,11 +457,9 @@ class StatsReport:
     def holm(self) -> tuple[dict[tuple[int, str], float], dict[tuple[int, str], bool]]:
         """Per ``(pair index, metric)``: the Holm adjusted p-value over every pair and metric
         of the report, and whether a resolved verdict stays resolved at the family-wise
-        ``1 - level`` (`trajbench.evaluation.statistics.holm`)."""
+        ``1 - level`` (`trajbench.evaluation.statistics.holm_verdicts`)."""
         keys = [(k, m) for k in range(len(self.pairs)) for m in self.metrics]
-        family = [self.pairs[k][2][m] for k, m in keys]
-        adjusted = holm([math.nan if i.p_value is None else i.p_value for i in family])
-        keep = survives_holm(family, self.level)
+        adjusted, keep = holm_verdicts([self.pairs[k][2][m] for k, m in keys], self.level)
         return ({key: float(a) for key, a in zip(keys, adjusted, strict=True)},
                 dict(zip(keys, keep, strict=True)))
 

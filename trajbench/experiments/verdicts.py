@@ -28,7 +28,7 @@ from trajbench.evaluation.statistics import (
     ScenarioValues,
     StatisticsError,
     compare_rows,
-    holm,
+    holm_verdicts,
     published_check,
     row_interval,
     survives_holm,
@@ -229,8 +229,7 @@ def _holm_summary(result: TableResult, level: float) -> dict[str, Any]:
     """The JSON's record of `holm_line`: the family's size and each verdict's adjusted
     p-value and whether it stays resolved."""
     family = comparison_family(result)
-    adjusted = holm([np.nan if i.p_value is None else i.p_value for _, _, i in family])
-    keep = survives_holm([i for _, _, i in family], level)
+    adjusted, keep = holm_verdicts([i for _, _, i in family], level)
     per_row: dict[str, dict[str, dict[str, Any]]] = {}
     for (row, m, interval), p, k in zip(family, adjusted, keep, strict=True):
         per_row.setdefault(row.label, {})[m] = {
